@@ -1,0 +1,3 @@
+from multipolar_cli.cli import main
+
+main()

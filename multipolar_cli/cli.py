@@ -1,0 +1,376 @@
+"""The `multipolar` command line: parses arguments and delegates to the library."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from typer import Abort
+
+try:  # recent typer vendors click; older releases use click itself
+    from typer._click.exceptions import ClickException, NoArgsIsHelpError, UsageError
+except ImportError:  # pragma: no cover
+    from click.exceptions import ClickException, UsageError
+
+    NoArgsIsHelpError = ()
+from rich.console import Console
+from rich.table import Table
+
+from multipolar_cli import __version__
+
+app = typer.Typer(
+    name="multipolar",
+    help="Transfer RL from a zoo of frozen source policies (MULTIPOLAR, IJCAI 2020).",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+zoo_app = typer.Typer(help="Inspect the zoo of source policies.", no_args_is_help=True)
+app.add_typer(zoo_app, name="zoo")
+
+out = Console()  # results (tables, JSON) go to stdout
+err = Console(stderr=True)  # progress and messages go to stderr
+
+ZooOpt = Annotated[Optional[Path], typer.Option("--zoo", help="Zoo folder (default: the shipped zoo).")]
+SetOpt = Annotated[list[str], typer.Option("--set", help="Override a hyperparameter: key=value (repeatable).")]
+ConfigOpt = Annotated[Optional[Path], typer.Option("--config", help="YAML file of hyperparameter overrides.")]
+JobsOpt = Annotated[int, typer.Option("-j", "--jobs", help="Runs in parallel (one process each).")]
+ThreadsOpt = Annotated[int, typer.Option("--threads", help="Torch threads per run.")]
+
+
+def parse_ints(text: str, what: str) -> list[int]:
+    """`0,1,2` or `8-15` or a mix."""
+    from multipolar_cli.errors import UserError
+
+    values: list[int] = []
+    parts = [p.strip() for p in text.split(",")]
+    if not text.strip() or any(not p for p in parts):
+        raise UserError(f"{what}: empty or malformed list {text!r} (expected e.g. 0,1,2 or 0-7)")
+    for p in parts:
+        try:
+            if "-" in p[1:]:
+                a, b = p.split("-", 1) if not p.startswith("-") else ("-" + p[1:].split("-", 1)[0], p[1:].split("-", 1)[1])
+                lo, hi = int(a), int(b)
+                if hi < lo:
+                    raise ValueError
+                values.extend(range(lo, hi + 1))
+            else:
+                values.append(int(p))
+        except ValueError:
+            raise UserError(f"{what}: {p!r} is not an integer or a range like 0-7") from None
+    return values
+
+
+def parse_names(text: str, what: str) -> list[str]:
+    from multipolar_cli.errors import UserError
+
+    parts = [p.strip() for p in text.split(",")]
+    if not text.strip() or any(not p for p in parts):
+        raise UserError(f"{what}: empty or malformed list {text!r} (expected e.g. a,b,c)")
+    return parts
+
+
+def _overrides(config: Optional[Path], sets: list[str]) -> dict:
+    from multipolar_cli.config import load_yaml, parse_set
+
+    return {**(load_yaml(config) if config else {}), **parse_set(sets)}
+
+
+def _fmt(x: float | None) -> str:
+    return "n/a" if x is None or x != x else f"{x:.1f}"
+
+
+def _finish(outcomes) -> None:
+    failed = [o for o in outcomes if not o.ok]
+    for o in failed:
+        err.print(f"[red]failed[/red] {o.label}: {o.error}")
+    if failed:
+        raise typer.Exit(1)
+
+
+@app.command("envs")
+def envs_cmd(as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False) -> None:
+    """List the environment families and their sampled parameters.
+
+    Example: multipolar envs
+    """
+    from multipolar_cli.envs import FAMILIES
+
+    if as_json:
+        data = [{"env": f.name, "env_id": f.env_id, "algorithm": f.algorithm, "paper_table": f.paper_table,
+                 "params": {p.name: {"low": p.low, "high": p.high, "doc": p.doc} for p in f.params}}
+                for f in FAMILIES.values()]
+        print(json.dumps(data, indent=2))
+        return
+    t = Table(title="environment families")
+    for c in ("env", "gymnasium id", "algo", "paper", "parameter", "range", "meaning"):
+        t.add_column(c)
+    for f in FAMILIES.values():
+        for i, p in enumerate(f.params):
+            head = (f.name, f.env_id, f.algorithm, f.paper_table) if i == 0 else ("", "", "", "")
+            t.add_row(*head, p.name, f"[{p.low:g}, {p.high:g}]", p.doc)
+    out.print(t)
+
+
+@app.command("sample-envs")
+def sample_envs(
+    env: Annotated[str, typer.Argument(help="Environment family, e.g. cartpole (see `multipolar envs`).")],
+    n: Annotated[int, typer.Option("-n", help="Number of instances.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="JSON file to write.")],
+    seed: Annotated[int, typer.Option("--seed", help="Sampling seed: same seed, same file.")] = 0,
+    ranges: Annotated[list[str], typer.Option("--range", help="Override a range: name=low:high (repeatable).")] = [],
+) -> None:
+    """Sample N environment instances from the paper's parameter ranges into a JSON file.
+
+    Example: multipolar sample-envs cartpole -n 16 --seed 0 -o cartpole.json --range length=0.5:1.5
+    """
+    from multipolar_cli import instances
+
+    inst = instances.sample(env, n, seed, ranges)
+    instances.write(inst, output)
+    err.print(f"wrote {len(inst.instances)} {env} instances to {output}")
+
+
+@app.command("train-source")
+def train_source(
+    instances_file: Annotated[Path, typer.Option("--instances", help="Instances JSON (from sample-envs).")],
+    ids: Annotated[str, typer.Option("--ids", help="Instance ids: 0,1,2 or 0-7.")],
+    seeds: Annotated[str, typer.Option("--seeds", help="Training seeds: 1,2.")] = "1",
+    timesteps: Annotated[Optional[int], typer.Option("--timesteps", help="Budget (default: the paper's).")] = None,
+    zoo: ZooOpt = None,
+    jobs: JobsOpt = 1,
+    sets: SetOpt = [],
+    config: ConfigOpt = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace existing zoo entries.")] = False,
+    threads: ThreadsOpt = 1,
+) -> None:
+    """Train one source per (instance, seed) with the paper's preset and save each into the zoo.
+
+    Example: multipolar train-source --instances cartpole.json --ids 0-7 --seeds 1 --zoo zoo -j 2
+    """
+    from multipolar_cli import instances
+    from multipolar_cli.config import resolve
+    from multipolar_cli.envs import get_family
+    from multipolar_cli.errors import UserError
+    from multipolar_cli.runner import run_jobs
+    from multipolar_cli.training import SourceJob, source_id
+    from multipolar_cli.zoo import Zoo
+
+    inst_set = instances.read(instances_file)
+    family = get_family(inst_set.family)
+    cfg = resolve(family, _overrides(config, sets), timesteps)
+    zoo_obj = Zoo(zoo)
+    plan = []
+    for i in parse_ints(ids, "--ids"):
+        inst = inst_set.get(i)
+        for s in parse_ints(seeds, "--seeds"):
+            entry = source_id(family.name, i, s)
+            if zoo_obj.path(entry).exists() and not overwrite:
+                raise UserError(f"zoo entry {entry} already exists in {zoo_obj.root} (pass --overwrite to replace it)")
+            plan.append(SourceJob(family=family.name, instance=inst.model_dump(), seed=s,
+                                  config=cfg.model_dump(mode="json"), zoo=str(zoo_obj.root), entry_id=entry,
+                                  overwrite=overwrite, instances_file=instances_file.name))
+    outcomes = run_jobs(plan, workers=jobs, threads=threads, console=err)
+    t = Table(title=f"sources trained into {zoo_obj.root}")
+    for c in ("id", "final return (last 100 episodes)"):
+        t.add_column(c)
+    for o in outcomes:
+        if o.ok:
+            t.add_row(o.result["id"], _fmt(o.result["final_return"]))
+    out.print(t)
+    _finish(outcomes)
+
+
+@zoo_app.command("list")
+def zoo_list(
+    env: Annotated[Optional[str], typer.Option("--env", help="Only this environment family.")] = None,
+    zoo: ZooOpt = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print a JSON list.")] = False,
+) -> None:
+    """List the zoo's source policies.
+
+    Example: multipolar zoo list --env cartpole --json
+    """
+    from multipolar_cli.envs import get_family
+    from multipolar_cli.errors import UserError
+    from multipolar_cli.zoo import Zoo, summary
+
+    if env is not None:
+        get_family(env)
+    z = Zoo(zoo)
+    if zoo is not None and not z.root.is_dir():
+        raise UserError(f"zoo folder {z.root} does not exist")
+    rows = [summary(m) for m in z.list(env)]
+    if as_json:
+        print(json.dumps(rows, indent=2))
+        return
+    t = Table(title=f"zoo {z.root} ({len(rows)} sources)")
+    for c in ("id", "env", "instance", "seed", "algo", "timesteps", "final return"):
+        t.add_column(c)
+    for r in rows:
+        t.add_row(r["id"], r["env"], str(r["instance_id"]), str(r["seed"]), r["algorithm"],
+                  f"{r['timesteps']:,}", _fmt(r["final_return"]))
+    out.print(t)
+
+
+@zoo_app.command("show")
+def zoo_show(
+    entry_id: Annotated[str, typer.Argument(help="Zoo id, e.g. cartpole-i0-s1.")],
+    zoo: ZooOpt = None,
+) -> None:
+    """Show one source's metadata (after a full integrity check).
+
+    Example: multipolar zoo show cartpole-i0-s1
+    """
+    from multipolar_cli.zoo import Zoo, describe
+
+    entry = Zoo(zoo).load(entry_id)
+    print(describe(entry.meta))
+
+
+@app.command("transfer")
+def transfer(
+    instances_file: Annotated[Path, typer.Option("--instances", help="Instances JSON holding the target.")],
+    target: Annotated[str, typer.Option("--target", help="Target instance id(s): 8 or 8,9 or 8-15.")],
+    method: Annotated[str, typer.Option("--method", help="mlp, rpl, multipolar, multipolar-fixed-agg, "
+                                        "multipolar-no-aux-state (comma list: each runs).")] = "multipolar",
+    sources: Annotated[Optional[str], typer.Option("--sources", help="Zoo ids: a,b,c,d (not for mlp).")] = None,
+    timesteps: Annotated[Optional[int], typer.Option("--timesteps", help="Budget (default: the paper's).")] = None,
+    seed: Annotated[str, typer.Option("--seed", help="Seed(s): 1 or 1,2,3.")] = "1",
+    runs: Annotated[Path, typer.Option("--runs", help="Folder for run folders.")] = Path("runs"),
+    zoo: ZooOpt = None,
+    jobs: JobsOpt = 1,
+    sets: SetOpt = [],
+    config: ConfigOpt = None,
+    allow_own_source: Annotated[bool, typer.Option("--allow-own-source",
+                                                   help="Allow a source trained on the target's instance.")] = False,
+    threads: ThreadsOpt = 1,
+) -> None:
+    """Train target agents: every combination of targets x methods x seeds.
+
+    Example: multipolar transfer --instances cartpole.json --target 8 --sources a,b,c,d \\
+    --method multipolar --timesteps 50000 --seed 1,2 --runs runs -j 2
+    """
+    from multipolar_cli import instances
+    from multipolar_cli.config import resolve
+    from multipolar_cli.envs import get_family
+    from multipolar_cli.errors import UserError
+    from multipolar_cli.heads import ALL_METHODS
+    from multipolar_cli.runner import run_jobs
+    from multipolar_cli.training import check_sources, make_transfer_job
+    from multipolar_cli.zoo import Zoo
+
+    methods = parse_names(method, "--method")
+    for m in methods:
+        if m not in ALL_METHODS:
+            raise UserError(f"unknown method {m!r} (known: {', '.join(ALL_METHODS)})")
+    inst_set = instances.read(instances_file)
+    family = get_family(inst_set.family)
+    cfg = resolve(family, _overrides(config, sets), timesteps)
+    zoo_obj = Zoo(zoo)
+    source_ids = parse_names(sources, "--sources") if sources is not None else []
+    if any(m != "mlp" for m in methods) and not source_ids:
+        raise UserError("--sources is required for transfer methods (e.g. --sources a,b,c,d)")
+    entries = [zoo_obj.load(s) for s in source_ids]
+    targets = [inst_set.get(t) for t in parse_ints(target, "--target")]
+    seeds = parse_ints(seed, "--seed")
+    plan = []
+    for t in targets:
+        for m in methods:
+            check_sources(family, t, entries, m, allow_own=allow_own_source)
+            for s in seeds:
+                plan.append(make_transfer_job(family, t, m, s, cfg, entries, zoo_obj, runs, str(instances_file)))
+    outcomes = run_jobs(plan, workers=jobs, threads=threads, console=err)
+    _print_runs(outcomes, cfg.timesteps)
+    _finish(outcomes)
+
+
+def _print_runs(outcomes, budget: int) -> None:
+    from multipolar_cli.report import read_episodes, run_score
+
+    done = [o.result for o in outcomes if o.ok]
+    if not done:
+        return
+    t = Table(title=f"runs (in {Path(done[0]['path']).parent})")
+    for c in ("run", f"mean training return, first {budget:,} steps", "last 100 episodes"):
+        t.add_column(c)
+    for r in done:
+        steps, returns = read_episodes(Path(r["path"]) / "episodes.csv")
+        t.add_row(r["name"], _fmt(run_score(steps, returns, budget)), _fmt(r["final_return"]))
+    out.print(t)
+
+
+@app.command("report")
+def report(
+    runs: Annotated[Path, typer.Argument(help="Folder holding run folders (searched recursively).")],
+    at: Annotated[str, typer.Option("--at", help="Budgets in env steps: 50000,100000.")] = "50000,100000",
+    fmt: Annotated[str, typer.Option("--format", help="table, markdown, csv or json.")] = "table",
+    resamples: Annotated[int, typer.Option("--resamples", help="Bootstrap resamples.")] = 10_000,
+    confidence: Annotated[float, typer.Option("--confidence", help="Confidence level.")] = 0.95,
+    seed: Annotated[int, typer.Option("--seed", help="Bootstrap seed.")] = 0,
+) -> None:
+    """Mean training return per env x method x K with 95% pivotal bootstrap CIs (the paper's Table 7).
+
+    Example: multipolar report runs --at 50000,100000 --format markdown
+    """
+    from multipolar_cli import report as rep
+    from multipolar_cli.errors import UserError
+
+    budgets = parse_ints(at, "--at")
+    if any(b <= 0 for b in budgets):
+        raise UserError("--at: budgets must be positive step counts")
+    if fmt not in ("table", "markdown", "csv", "json"):
+        raise UserError(f"unknown --format {fmt!r} (table, markdown, csv, json)")
+    if resamples < 100:
+        raise UserError("--resamples must be at least 100")
+    if not 0 < confidence < 1:
+        raise UserError("--confidence must be between 0 and 1")
+    rows = rep.summarize(rep.load_runs(runs), budgets, resamples, confidence, seed)
+    if fmt == "json":
+        sys.stdout.write(rep.to_json(rows))
+    elif fmt == "csv":
+        sys.stdout.write(rep.to_csv(rows))
+    elif fmt == "markdown":
+        sys.stdout.write(rep.to_markdown(rows))
+    else:
+        out.print(rep.to_rich(rows))
+
+
+def _version(value: bool) -> None:
+    if value:
+        print(f"multipolar {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
+                                                help="Print the version.")] = False) -> None:
+    pass
+
+
+def main() -> None:
+    from multipolar_cli.errors import UserError
+
+    try:
+        rc = app(standalone_mode=False)
+    except UserError as e:
+        err.print(f"error: {e}", markup=False, highlight=False, soft_wrap=True)
+        sys.exit(2)
+    except NoArgsIsHelpError as e:
+        e.show()
+        sys.exit(0)
+    except UsageError as e:
+        hint = f" (see `{e.ctx.command_path} --help`)" if e.ctx is not None else ""
+        err.print(f"error: {e.format_message()}{hint}", markup=False, highlight=False, soft_wrap=True)
+        sys.exit(2)
+    except ClickException as e:
+        err.print(f"error: {e.format_message()}", markup=False, highlight=False, soft_wrap=True)
+        sys.exit(e.exit_code)
+    except (Abort, KeyboardInterrupt):
+        err.print("aborted", markup=False)
+        sys.exit(130)
+    sys.exit(rc if isinstance(rc, int) else 0)

@@ -1,0 +1,66 @@
+"""CartPole (paper Table 1) on gymnasium's CartPole-v1."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import gymnasium as gym
+
+from multipolar_cli.envs.base import EnvFamily, Param
+
+PARAMS = (
+    # gymnasium's `length` is half the pole's length (default 0.5); the paper's range applies to it,
+    # as in the authors' code.
+    Param("length", 0.1, 3.0, "pole half-length `length` [m] (gymnasium default 0.5)"),
+    Param("force", 6.0, 13.0, "push force magnitude `force_mag` [N] (default 10)"),
+    # The paper lists gravity as [-14, -6]; gymnasium stores its magnitude.
+    Param("gravity", 6.0, 14.0, "gravity magnitude g [m/s^2] (default 9.8)"),
+    Param("pole_mass", 0.1, 3.0, "pole mass `masspole` [kg] (default 0.1)"),
+    Param("cart_mass", 0.3, 4.0, "cart mass `masscart` [kg] (default 1.0)"),
+)
+
+
+def apply(env: gym.Env, params: Mapping[str, float]) -> gym.Env:
+    u = env.unwrapped
+    u.length = params["length"]
+    u.force_mag = params["force"]
+    u.gravity = params["gravity"]
+    u.masspole = params["pole_mass"]
+    u.masscart = params["cart_mass"]
+    # CartPoleEnv caches these two in __init__; without recomputing them the masses and the
+    # length would not reach the dynamics (the authors' original code fell into this).
+    u.total_mass = u.masspole + u.masscart
+    u.polemass_length = u.masspole * u.length
+    return env
+
+
+# rl-baselines-zoo / the authors' stable-baselines settings (reference-facts section 1).
+PRESET = {
+    "algorithm": "ppo",
+    "timesteps": 100_000,
+    "n_envs": 8,
+    "n_steps": 32,
+    "batch_size": 256,
+    "n_epochs": 20,
+    "gamma": 0.98,
+    "gae_lambda": 0.8,
+    "learning_rate": "lin_1e-3",
+    "clip_range": "lin_0.2",
+    "ent_coef": 0.0,
+    "vf_coef": 0.5,
+    "max_grad_norm": 0.5,
+    "net_arch": [64, 64],
+    "activation": "tanh",
+    "normalize_obs": False,
+    "normalize_reward": False,
+}
+
+FAMILY = EnvFamily(
+    name="cartpole",
+    env_id="CartPole-v1",
+    paper_table="Table 1",
+    params=PARAMS,
+    apply=apply,
+    algorithm="ppo",
+    preset=PRESET,
+)

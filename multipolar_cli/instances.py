@@ -1,0 +1,138 @@
+"""Environment instances: sampled parameter sets, stored as a versioned, validated JSON file."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
+
+from multipolar_cli import __version__
+from multipolar_cli.envs import get_family
+from multipolar_cli.envs.base import check_value
+from multipolar_cli.errors import UserError
+from multipolar_cli.fileio import atomic_write_text
+from multipolar_cli.validation import one_line
+
+FORMAT = "multipolar.instances"
+FORMAT_VERSION = 1
+
+
+class Range(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    low: float
+    high: float
+
+
+class Instance(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    id: int
+    params: dict[str, float]
+
+    def key(self, family: str) -> str:
+        """Identity of the dynamics themselves, independent of file and id."""
+        blob = json.dumps({"family": family, "params": self.params}, sort_keys=True)
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+class InstanceSet(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    format: Literal["multipolar.instances"] = FORMAT
+    version: Literal[1] = FORMAT_VERSION
+    family: str
+    seed: int
+    ranges: dict[str, Range]
+    instances: list[Instance]
+    tool_version: str = __version__
+
+    @model_validator(mode="after")
+    def _consistent(self) -> InstanceSet:
+        family = get_family(self.family)
+        if set(self.ranges) != set(family.param_names):
+            raise ValueError(f"ranges must cover exactly {', '.join(family.param_names)}")
+        ids = [i.id for i in self.instances]
+        if len(set(ids)) != len(ids):
+            raise ValueError("instance ids are not unique")
+        for inst in self.instances:
+            family.check_params(inst.params)
+            for name, value in inst.params.items():
+                r = self.ranges[name]
+                if not r.low <= value <= r.high:
+                    raise ValueError(f"instance {inst.id}: {name}={value} outside its range [{r.low}, {r.high}]")
+        return self
+
+    def get(self, instance_id: int) -> Instance:
+        for inst in self.instances:
+            if inst.id == instance_id:
+                return inst
+        raise UserError(f"no instance {instance_id} in this file (ids {self.instances[0].id}..{self.instances[-1].id})")
+
+
+def parse_range(text: str) -> tuple[str, float, float]:
+    """`name=low:high` -> (name, low, high)."""
+    try:
+        name, bounds = text.split("=", 1)
+        low_s, high_s = bounds.split(":", 1)
+        return name.strip(), float(low_s), float(high_s)
+    except ValueError:
+        raise UserError(f"invalid range {text!r}: expected name=low:high, e.g. length=0.5:1.5") from None
+
+
+def sample(family_name: str, n: int, seed: int, overrides: Sequence[str] = ()) -> InstanceSet:
+    """N instances drawn uniformly from the paper's ranges (or user overrides), reproducibly from `seed`."""
+    family = get_family(family_name)
+    if n <= 0:
+        raise UserError(f"-n must be a positive number of instances, got {n}")
+    ranges = family.default_ranges()
+    for text in overrides:
+        name, low, high = parse_range(text)
+        p = family.param(name)
+        check_value(p, low, "low bound")
+        check_value(p, high, "high bound")
+        if not low <= high:
+            raise UserError(f"invalid range {text!r}: low bound must not exceed high bound")
+        ranges[name] = (low, high)
+    rng = np.random.default_rng(seed)
+    # One column per parameter, in table order: adding instances (larger n) keeps the first ones.
+    draws = rng.uniform(size=(n, len(family.params)))
+    instances = []
+    for i in range(n):
+        params = {}
+        for j, p in enumerate(family.params):
+            low, high = ranges[p.name]
+            params[p.name] = float(low + (high - low) * draws[i, j])
+        instances.append(Instance(id=i, params=params))
+    return InstanceSet(
+        family=family.name,
+        seed=seed,
+        ranges={k: Range(low=lo, high=hi) for k, (lo, hi) in ranges.items()},
+        instances=instances,
+    )
+
+
+def write(instances: InstanceSet, path: str | Path) -> Path:
+    text = instances.model_dump_json(indent=2) + "\n"
+    # Round-trip through the validator before anything touches the disk.
+    InstanceSet.model_validate_json(text)
+    return atomic_write_text(path, text)
+
+
+def read(path: str | Path) -> InstanceSet:
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"instances file {path} does not exist")
+    try:
+        return InstanceSet.model_validate_json(path.read_bytes())
+    except ValidationError as e:
+        raise UserError(f"instances file {path} is invalid: {one_line(e)}") from None
+    except UserError as e:
+        raise UserError(f"instances file {path} is invalid: {e}") from None
+
+
+def same_dynamics(a: Mapping[str, float], b: Mapping[str, float]) -> bool:
+    return a.keys() == b.keys() and all(math.isclose(a[k], b[k], rel_tol=0, abs_tol=1e-12) for k in a)

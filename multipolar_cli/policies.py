@@ -1,0 +1,105 @@
+"""SB3 policies whose actor is a transfer head over frozen sources (MULTIPOLAR, its ablations, RPL).
+
+The env must be wrapped in `SourceActions`, so observations are {"obs": s_t, "sources": A_t}:
+
+    from stable_baselines3 import PPO
+    from multipolar_cli.policies import MultipolarPolicy
+    model = PPO(MultipolarPolicy, SourceActions(venv, bank), policy_kwargs=dict(net_arch=[64, 64]))
+
+The source actions reach the head through the actor latent, so SB3's own forward /
+evaluate_actions / predict code runs unchanged: the features are [s_t, vec(A_t)], the MLP
+extractor applies the policy and value MLPs to s_t only and appends vec(A_t) to the actor latent.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, MlpExtractor
+from torch import nn
+
+from multipolar_cli.heads import METHODS
+
+
+class SourceObsExtractor(BaseFeaturesExtractor):
+    """{"obs": s_t, "sources": A_t} -> [s_t, vec(A_t)]."""
+
+    def __init__(self, observation_space: spaces.Dict):
+        self.obs_dim = int(np.prod(observation_space["obs"].shape))
+        self.sources_shape = tuple(observation_space["sources"].shape)
+        super().__init__(observation_space, features_dim=self.obs_dim + int(np.prod(self.sources_shape)))
+
+    def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
+        return th.cat([observations["obs"].flatten(1), observations["sources"].flatten(1)], dim=1)
+
+
+class SourcePassthroughMlp(nn.Module):
+    """SB3's MlpExtractor on s_t; the actor latent is [h_pi(s_t), vec(A_t)], the critic's h_vf(s_t)."""
+
+    def __init__(self, obs_dim: int, n_source_values: int, net_arch: Any, activation_fn: type[nn.Module], device: Any):
+        super().__init__()
+        self.obs_dim = obs_dim
+        self.mlp = MlpExtractor(obs_dim, net_arch=net_arch, activation_fn=activation_fn, device=device)
+        self.hidden_dim_pi = self.mlp.latent_dim_pi
+        self.latent_dim_pi = self.hidden_dim_pi + n_source_values
+        self.latent_dim_vf = self.mlp.latent_dim_vf
+
+    def forward(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        return self.forward_actor(features), self.forward_critic(features)
+
+    def forward_actor(self, features: th.Tensor) -> th.Tensor:
+        s, a = features[:, : self.obs_dim], features[:, self.obs_dim :]
+        return th.cat([self.mlp.forward_actor(s), a], dim=1)
+
+    def forward_critic(self, features: th.Tensor) -> th.Tensor:
+        return self.mlp.forward_critic(features[:, : self.obs_dim])
+
+
+class MultipolarPolicy(ActorCriticPolicy):
+    """Actor-critic policy with a transfer head as its action net.
+
+    :param method: "multipolar" (default), "rpl", "multipolar-fixed-agg" or "multipolar-no-aux-state".
+    Other arguments are ActorCriticPolicy's; `net_arch` is the MLP baseline's, used for F_aux and the critic.
+    """
+
+    def __init__(self, observation_space: spaces.Dict, action_space: spaces.Space, lr_schedule,
+                 method: str = "multipolar", **kwargs: Any):
+        if method not in METHODS:
+            raise ValueError(f"unknown transfer method {method!r} (known: {', '.join(METHODS)})")
+        if not isinstance(observation_space, spaces.Dict) or set(observation_space.spaces) != {"obs", "sources"}:
+            raise ValueError("MultipolarPolicy needs observations {'obs', 'sources'}: wrap the env in SourceActions")
+        self.method = method
+        self.head_class, self.head_options = METHODS[method]
+        kwargs.setdefault("features_extractor_class", SourceObsExtractor)
+        super().__init__(observation_space, action_space, lr_schedule, **kwargs)
+
+    @property
+    def n_sources(self) -> int:
+        return int(self.observation_space["sources"].shape[0])
+
+    def _build_mlp_extractor(self) -> None:
+        net_arch = self.net_arch
+        if not self.head_options.get("state_aux", True):
+            # F_aux is a state-independent vector: no policy MLP to train.
+            vf = net_arch["vf"] if isinstance(net_arch, dict) else net_arch
+            net_arch = {"pi": [], "vf": list(vf)}
+        obs_dim = self.features_extractor.obs_dim
+        n_values = self.features_dim - obs_dim
+        self.mlp_extractor = SourcePassthroughMlp(obs_dim, n_values, net_arch, self.activation_fn, self.device)
+
+    def _build(self, lr_schedule) -> None:
+        super()._build(lr_schedule)
+        k, d = self.observation_space["sources"].shape
+        # The transfer head replaces the plain linear action net SB3 just built; its own init
+        # (theta_agg = 1, F_aux's last layer with gain 0.01) must survive, so it comes after.
+        self.action_net = self.head_class(self.mlp_extractor.hidden_dim_pi, k, d, **self.head_options)
+        self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data["method"] = self.method
+        return data

@@ -1,0 +1,181 @@
+"""The paper's metric and its confidence intervals, as small functions over run folders.
+
+Per run: the mean of the training-episode returns over the episodes that finished within the first
+N env steps (all parallel envs, time order). Across runs: the mean with a 95 % bootstrap CI,
+10,000 resamples, pivotal ("basic") method: [2m - q(0.975), 2m - q(0.025)].
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import warnings
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy import stats
+
+from multipolar_cli.errors import UserError
+
+METHOD_ORDER = ["mlp", "rpl", "a2t", "multipolar", "multipolar-fixed-agg", "multipolar-no-aux-state"]
+
+
+@dataclass
+class Run:
+    name: str
+    env: str
+    method: str
+    k: int
+    seed: int
+    target: int
+    timesteps: np.ndarray  # episode end, in env steps
+    returns: np.ndarray
+
+
+def run_score(timesteps: np.ndarray, returns: np.ndarray, at: int) -> float:
+    """Mean return of the episodes finished within the first `at` steps (NaN if none did)."""
+    mask = timesteps <= at
+    return float(returns[mask].mean()) if mask.any() else math.nan
+
+
+def bootstrap_ci(values: Sequence[float], n_resamples: int = 10_000, confidence: float = 0.95,
+                 seed: int = 0) -> tuple[float, float, float]:
+    """(mean, lo, hi): mean with its pivotal bootstrap confidence interval (scipy, method="basic")."""
+    x = np.asarray(values, dtype=np.float64)
+    m = float(x.mean())
+    if x.size < 2:
+        return m, math.nan, math.nan
+    if np.ptp(x) == 0:
+        return m, m, m
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = stats.bootstrap((x,), np.mean, n_resamples=n_resamples, confidence_level=confidence,
+                              method="basic", vectorized=True, rng=np.random.default_rng(seed))
+    return m, float(res.confidence_interval.low), float(res.confidence_interval.high)
+
+
+def load_runs(root: str | Path) -> list[Run]:
+    root = Path(root)
+    if not root.is_dir():
+        raise UserError(f"runs folder {root} does not exist")
+    runs = []
+    for cfg_path in sorted(root.rglob("config.json")):
+        run_dir = cfg_path.parent
+        if run_dir.name.endswith(".partial"):
+            continue
+        status_path, ep_path = run_dir / "status.json", run_dir / "episodes.csv"
+        try:
+            if json.loads(status_path.read_text()).get("status") != "done":
+                continue
+            cfg = json.loads(cfg_path.read_text())
+            t, r = read_episodes(ep_path)
+            runs.append(Run(name=cfg["name"], env=cfg["env"], method=cfg["method"], k=int(cfg["k"]),
+                            seed=int(cfg["seed"]), target=int(cfg["target"]["id"]), timesteps=t, returns=r))
+        except (OSError, ValueError, KeyError, TypeError):
+            continue  # not a (complete) run folder of ours
+    if not runs:
+        raise UserError(f"no finished runs under {root}")
+    return runs
+
+
+def read_episodes(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    with open(path, newline="") as f:
+        reader = csv.reader(f)
+        header = next(reader)
+        ti, ri = header.index("timestep"), header.index("return")
+        rows = [(int(row[ti]), float(row[ri])) for row in reader]
+    arr = np.asarray(rows, dtype=np.float64).reshape(-1, 2)
+    return arr[:, 0], arr[:, 1]
+
+
+def _method_key(method: str) -> tuple[int, str]:
+    return (METHOD_ORDER.index(method) if method in METHOD_ORDER else len(METHOD_ORDER), method)
+
+
+def summarize(runs: Iterable[Run], at: Sequence[int], n_resamples: int = 10_000, confidence: float = 0.95,
+              seed: int = 0) -> list[dict[str, Any]]:
+    """One row per (env, method, K) group and budget: mean, lo, hi, n_runs."""
+    groups: dict[tuple[str, str, int], list[Run]] = {}
+    for run in runs:
+        groups.setdefault((run.env, run.method, run.k), []).append(run)
+    rows = []
+    for env, method, k in sorted(groups, key=lambda g: (g[0], _method_key(g[1]), g[2])):
+        members = groups[(env, method, k)]
+        for n in at:
+            scores = [s for r in members if not math.isnan(s := run_score(r.timesteps, r.returns, n))]
+            if scores:
+                mean, lo, hi = bootstrap_ci(scores, n_resamples, confidence, seed)
+            else:
+                mean = lo = hi = math.nan
+            rows.append({"env": env, "method": method, "K": k, "at": int(n),
+                         "mean": mean, "lo": lo, "hi": hi, "n_runs": len(scores)})
+    return rows
+
+
+def _num(x: float) -> str:
+    return "n/a" if math.isnan(x) else f"{x:.1f}"
+
+
+def cell(row: dict[str, Any]) -> str:
+    """The paper's format: mean (lo, hi)."""
+    if math.isnan(row["mean"]):
+        return "n/a"
+    if math.isnan(row["lo"]):
+        return f"{_num(row['mean'])} (n={row['n_runs']})"
+    return f"{_num(row['mean'])} ({_num(row['lo'])}, {_num(row['hi'])})"
+
+
+def pivot(rows: Sequence[dict[str, Any]]) -> tuple[list[int], list[tuple[tuple[str, str, int], dict[int, dict]]]]:
+    budgets = sorted({r["at"] for r in rows})
+    table: dict[tuple[str, str, int], dict[int, dict]] = {}
+    for r in rows:
+        table.setdefault((r["env"], r["method"], r["K"]), {})[r["at"]] = r
+    return budgets, list(table.items())
+
+
+def label(method: str, k: int) -> str:
+    return method if method in ("mlp", "rpl") else f"{method} (K={k})"
+
+
+def to_markdown(rows: Sequence[dict[str, Any]]) -> str:
+    budgets, table = pivot(rows)
+    head = "| env | method | runs | " + " | ".join(f"{b:,}" for b in budgets) + " |"
+    sep = "|---|---|---|" + "---|" * len(budgets)
+    lines = [head, sep]
+    for (env, method, k), by_at in table:
+        n = max(r["n_runs"] for r in by_at.values())
+        lines.append(f"| {env} | {label(method, k)} | {n} | " + " | ".join(cell(by_at[b]) for b in budgets) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def to_csv(rows: Sequence[dict[str, Any]]) -> str:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=["env", "method", "K", "at", "mean", "lo", "hi", "n_runs"], lineterminator="\n")
+    w.writeheader()
+    w.writerows(rows)
+    return buf.getvalue()
+
+
+def to_json(rows: Sequence[dict[str, Any]]) -> str:
+    clean = [{k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in r.items()} for r in rows]
+    return json.dumps(clean, indent=2) + "\n"
+
+
+def to_rich(rows: Sequence[dict[str, Any]], title: str | None = None):
+    from rich.table import Table
+
+    budgets, table = pivot(rows)
+    t = Table(title=title or "mean training return (95% bootstrap CI, pivotal)")
+    for col in ("env", "method", "runs"):
+        t.add_column(col)
+    for b in budgets:
+        t.add_column(f"{b:,} steps", justify="right")
+    for (env, method, k), by_at in table:
+        n = max(r["n_runs"] for r in by_at.values())
+        t.add_row(env, label(method, k), str(n), *(cell(by_at[b]) for b in budgets))
+    return t

@@ -1,0 +1,130 @@
+"""Run training jobs one by one or in parallel worker processes, with a rich progress bar each."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import queue
+import threading
+import traceback
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from typing import Any
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, ProgressColumn, Task, TextColumn, TimeElapsedColumn
+from rich.text import Text
+
+from multipolar_cli.errors import UserError
+
+
+@dataclass
+class Outcome:
+    label: str
+    ok: bool
+    result: dict[str, Any] | None = None
+    error: str | None = None
+
+
+class _Rate(ProgressColumn):
+    def render(self, task: Task) -> Text:
+        speed = task.finished_speed or task.speed
+        return Text(f"{speed:,.0f} steps/s" if speed else "- steps/s", style="cyan")
+
+
+class _Return(ProgressColumn):
+    def render(self, task: Task) -> Text:
+        r = task.fields.get("mean_return")
+        return Text("return -" if r is None else f"return {r:,.1f}", style="green")
+
+
+def _progress(console: Console) -> Progress:
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), _Rate(), _Return(),
+                    TimeElapsedColumn(), console=console, transient=False)
+
+
+def set_threads(n: int) -> None:
+    import torch
+
+    torch.set_num_threads(n)
+    os.environ["OMP_NUM_THREADS"] = str(n)
+
+
+_QUEUE: Any = None
+
+
+def _worker_init(q: Any, threads: int) -> None:
+    global _QUEUE
+    _QUEUE = q
+    set_threads(threads)
+
+
+def _worker_run(index: int, job: Any) -> dict[str, Any]:
+    from multipolar_cli.training import execute
+
+    def report(steps: int, mean_return: float | None) -> None:
+        _QUEUE.put((index, steps, mean_return))
+
+    return execute(job, report)
+
+
+def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: Console | None = None) -> list[Outcome]:
+    """Run every job; a failing job is reported and does not stop the others."""
+    console = console or Console(stderr=True)
+    if workers < 1:
+        raise UserError(f"-j must be at least 1, got {workers}")
+    outcomes: list[Outcome | None] = [None] * len(jobs)
+    with _progress(console) as progress:
+        tasks = [progress.add_task(j.label, total=j.total_steps, mean_return=None) for j in jobs]
+
+        def update(i: int, steps: int, mean_return: float | None) -> None:
+            progress.update(tasks[i], completed=min(steps, jobs[i].total_steps), mean_return=mean_return)
+
+        if workers == 1 or len(jobs) == 1:
+            from multipolar_cli.training import execute
+
+            set_threads(threads)
+            for i, job in enumerate(jobs):
+                try:
+                    outcomes[i] = Outcome(job.label, True, execute(job, lambda s, r, i=i: update(i, s, r)))
+                except UserError as e:
+                    outcomes[i] = Outcome(job.label, False, error=str(e))
+                except Exception as e:  # noqa: BLE001 - one failing run must not stop a sweep
+                    outcomes[i] = Outcome(job.label, False, error=f"{type(e).__name__}: {e}")
+                    console.print(traceback.format_exc(), style="dim")
+        else:
+            ctx = mp.get_context("spawn")
+            q = ctx.Queue()
+            stop = threading.Event()
+
+            def drain() -> None:
+                while not stop.is_set():
+                    try:
+                        update(*q.get(timeout=0.2))
+                    except queue.Empty:
+                        continue
+
+            drainer = threading.Thread(target=drain, daemon=True)
+            drainer.start()
+            try:
+                with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx,
+                                         initializer=_worker_init, initargs=(q, threads)) as pool:
+                    futures = {pool.submit(_worker_run, i, job): i for i, job in enumerate(jobs)}
+                    for fut in as_completed(futures):
+                        i = futures[fut]
+                        try:
+                            outcomes[i] = Outcome(jobs[i].label, True, fut.result())
+                        except UserError as e:
+                            outcomes[i] = Outcome(jobs[i].label, False, error=str(e))
+                        except Exception as e:  # noqa: BLE001
+                            outcomes[i] = Outcome(jobs[i].label, False, error=f"{type(e).__name__}: {e}")
+            finally:
+                stop.set()
+                drainer.join()
+                while True:  # last reports that raced the end
+                    try:
+                        update(*q.get_nowait())
+                    except queue.Empty:
+                        break
+    return [o for o in outcomes if o is not None]

@@ -1,0 +1,198 @@
+"""Frozen deterministic source policies mu_i, and all K of them evaluated in one batched forward.
+
+A source is plain data (layer weights, its own observation statistics, an output rule), so a zoo
+file never carries code. The bank stacks the weights of same-shaped sources and computes
+A_t = [mu_1(s_t); ...; mu_K(s_t)] for every parallel env with one batched matmul per layer.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+
+OUTPUTS = ("argmax", "clip", "tanh")
+
+
+@dataclass
+class SourceActor:
+    """A deterministic policy as data: obs -normalise-> MLP -> output rule -> action.
+
+    output: "argmax" -> one-hot over D discrete actions (paper section 3);
+            "clip"   -> Gaussian-policy mean clipped to the action bounds (PPO);
+            "tanh"   -> squashed mean rescaled to the action bounds (SAC).
+    """
+
+    weights: list[np.ndarray]  # layer l: (out, in), float32
+    biases: list[np.ndarray]  # layer l: (out,), float32
+    activation: str  # between hidden layers: "tanh" or "relu"
+    output: str
+    obs_mean: np.ndarray | None = None  # the source's own running statistics (float64), or None
+    obs_var: np.ndarray | None = None
+    obs_clip: float = 10.0
+    obs_epsilon: float = 1e-8
+    action_low: np.ndarray | None = None  # box actions only
+    action_high: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.output not in OUTPUTS:
+            raise ValueError(f"unknown output rule {self.output!r}")
+        if self.activation not in ("tanh", "relu"):
+            raise ValueError(f"unknown activation {self.activation!r}")
+        for l, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            if w.ndim != 2 or b.shape != (w.shape[0],):
+                raise ValueError(f"layer {l}: weight {w.shape} and bias {b.shape} do not fit")
+            if l and w.shape[1] != self.weights[l - 1].shape[0]:
+                raise ValueError(f"layer {l} takes {w.shape[1]} inputs but layer {l - 1} gives {self.weights[l - 1].shape[0]}")
+        if (self.obs_mean is None) != (self.obs_var is None):
+            raise ValueError("obs_mean and obs_var come together")
+        if self.obs_mean is not None and self.obs_mean.shape != (self.obs_dim,):
+            raise ValueError(f"observation statistics of shape {self.obs_mean.shape} for {self.obs_dim} inputs")
+        if self.output != "argmax":
+            if self.action_low is None or self.action_high is None:
+                raise ValueError("box-action sources need action bounds")
+            if self.action_low.shape != (self.action_dim,) or self.action_high.shape != (self.action_dim,):
+                raise ValueError("action bounds do not match the output layer")
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self.weights[0].shape[1])
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.weights[-1].shape[0])
+
+    @property
+    def hidden(self) -> list[int]:
+        return [int(w.shape[0]) for w in self.weights[:-1]]
+
+    def signature(self) -> tuple:
+        """Sources with equal signatures are stacked into one batched forward."""
+        return (tuple(w.shape for w in self.weights), self.activation, self.output)
+
+    def normalize(self, obs: np.ndarray) -> np.ndarray:
+        # Same arithmetic as SB3's VecNormalize (float64, divide by sqrt(var + eps), clip).
+        if self.obs_mean is None:
+            return obs.astype(np.float32)
+        x = (obs - self.obs_mean) / np.sqrt(self.obs_var + self.obs_epsilon)
+        return np.clip(x, -self.obs_clip, self.obs_clip).astype(np.float32)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Reference (unbatched) evaluation: (N, obs_dim) raw observations -> (N, D) actions."""
+        return SourceBank([self])(obs)[:, 0, :]
+
+
+class _StackedMLP:
+    """G same-shaped sources: weights stacked to (G, in, out), evaluated with torch.baddbmm."""
+
+    def __init__(self, sources: Sequence[SourceActor]):
+        s0 = sources[0]
+        self.n = len(sources)
+        self.weights = [th.from_numpy(np.stack([s.weights[l].T for s in sources]).astype(np.float32)).contiguous()
+                        for l in range(len(s0.weights))]
+        self.biases = [th.from_numpy(np.stack([s.biases[l] for s in sources]).astype(np.float32))[:, None, :]
+                       for l in range(len(s0.biases))]
+        self.activation = th.tanh if s0.activation == "tanh" else th.relu
+        self.output = s0.output
+        self.action_dim = s0.action_dim
+        obs_dim = s0.obs_dim
+        self.normalized = any(s.obs_mean is not None for s in sources)
+        mean = np.zeros((self.n, 1, obs_dim))
+        std = np.ones((self.n, 1, obs_dim))
+        clip = np.full((self.n, 1, 1), np.inf)
+        for g, s in enumerate(sources):
+            if s.obs_mean is not None:
+                mean[g, 0] = s.obs_mean
+                std[g, 0] = np.sqrt(s.obs_var + s.obs_epsilon)
+                clip[g] = s.obs_clip
+        self.mean, self.std, self.clip = mean, std, clip
+        if s0.output != "argmax":
+            self.low = th.from_numpy(np.stack([s.action_low for s in sources]).astype(np.float32))[:, None, :]
+            self.high = th.from_numpy(np.stack([s.action_high for s in sources]).astype(np.float32))[:, None, :]
+
+    @th.inference_mode()
+    def __call__(self, obs: np.ndarray) -> th.Tensor:
+        """(N, obs_dim) raw observations -> (G, N, D) actions."""
+        if self.normalized:  # each source sees the observation normalised with its own statistics
+            h = th.from_numpy(np.clip((obs[None] - self.mean) / self.std, -self.clip, self.clip).astype(np.float32))
+        else:
+            h = th.from_numpy(obs.astype(np.float32)).expand(self.n, -1, -1)
+        last = len(self.weights) - 1
+        for l, (w, b) in enumerate(zip(self.weights, self.biases)):
+            h = th.baddbmm(b, h, w)
+            if l < last:
+                h = self.activation(h)
+        if self.output == "argmax":
+            return th.nn.functional.one_hot(h.argmax(-1), self.action_dim).to(th.float32)
+        if self.output == "clip":
+            return th.maximum(th.minimum(h, self.high), self.low)
+        # SAC: tanh squashing, then SB3's unscale_action to the env's bounds
+        return self.low + 0.5 * (th.tanh(h) + 1.0) * (self.high - self.low)
+
+
+class SourceBank:
+    """mu_1..mu_K as one callable: (N, obs_dim) raw observations -> A_t of shape (N, K, D)."""
+
+    def __init__(self, sources: Sequence[SourceActor]):
+        if not sources:
+            raise ValueError("a source bank needs at least one source")
+        dims = {(s.obs_dim, s.action_dim, s.output == "argmax") for s in sources}
+        if len(dims) != 1:
+            raise ValueError("all sources must share observation size and action space")
+        self.n_sources = len(sources)
+        self.obs_dim, self.action_dim, self.discrete = next(iter(dims))
+        groups: dict[tuple, list[int]] = {}
+        for k, s in enumerate(sources):
+            groups.setdefault(s.signature(), []).append(k)
+        self._groups = [(np.asarray(idx), _StackedMLP([sources[k] for k in idx])) for idx in groups.values()]
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs).reshape(-1, self.obs_dim)
+        if len(self._groups) == 1:
+            return self._groups[0][1](obs).transpose(0, 1).numpy()
+        out = np.empty((obs.shape[0], self.n_sources, self.action_dim), dtype=np.float32)
+        for idx, mlp in self._groups:
+            out[:, idx, :] = mlp(obs).transpose(0, 1).numpy()
+        return out
+
+
+class SourceActions(VecEnvWrapper):
+    """Adds A_t to each observation: {"obs": s_t, "sources": A_t (K, D)}.
+
+    Sits directly on the raw envs, so the sources see raw observations (each then applies its own
+    normalisation); a VecNormalize above it normalises only the "obs" key for the target. The
+    source actions are computed once per env step and travel with the observation into the
+    rollout / replay buffer, so PPO epochs and SAC updates never evaluate a source again.
+    """
+
+    def __init__(self, venv: VecEnv, bank: SourceBank):
+        obs_space = venv.observation_space
+        if not isinstance(obs_space, spaces.Box) or obs_space.shape != (bank.obs_dim,):
+            raise ValueError(f"sources take {bank.obs_dim} observations, the env gives {obs_space}")
+        act = venv.action_space
+        if bank.discrete:
+            low, high = 0.0, 1.0
+        else:
+            low = np.broadcast_to(act.low.astype(np.float32), (bank.n_sources, bank.action_dim))
+            high = np.broadcast_to(act.high.astype(np.float32), (bank.n_sources, bank.action_dim))
+        sources_space = spaces.Box(low, high, (bank.n_sources, bank.action_dim), np.float32)
+        super().__init__(venv, observation_space=spaces.Dict({"obs": obs_space, "sources": sources_space}))
+        self.bank = bank
+
+    def reset(self):
+        obs = self.venv.reset()
+        return {"obs": obs, "sources": self.bank(obs)}
+
+    def step_wait(self):
+        obs, rewards, dones, infos = self.venv.step_wait()
+        done_idx = [i for i in np.flatnonzero(dones) if "terminal_observation" in infos[i]]
+        if done_idx:  # SAC's replay and PPO's bootstrap need A at the true last state too
+            last = np.stack([infos[i]["terminal_observation"] for i in done_idx])
+            last_a = self.bank(last)
+            for j, i in enumerate(done_idx):
+                infos[i]["terminal_observation"] = {"obs": last[j], "sources": last_a[j]}
+        return {"obs": obs, "sources": self.bank(obs)}, rewards, dones, infos

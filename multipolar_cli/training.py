@@ -1,0 +1,326 @@
+"""Training jobs: a source for the zoo, or a target run (MLP baseline or a transfer method)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import platform
+import shutil
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import stable_baselines3
+import torch as th
+from safetensors.numpy import save_file
+from stable_baselines3 import PPO
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
+from torch import nn
+
+from multipolar_cli import __version__
+from multipolar_cli.callbacks import EpisodeLog, Progress, ProgressFn, Snapshots
+from multipolar_cli.config import ACTIVATIONS, TrainConfig, resolve
+from multipolar_cli.envs import EnvFamily, get_family
+from multipolar_cli.errors import UserError
+from multipolar_cli.fileio import atomic_write, atomic_write_json, atomic_write_text
+from multipolar_cli.heads import METHODS, theta_agg
+from multipolar_cli.instances import Instance, same_dynamics
+from multipolar_cli.policies import MultipolarPolicy
+from multipolar_cli.sources import SourceActions, SourceActor, SourceBank
+from multipolar_cli.zoo import SpaceSpec, Zoo, ZooEntry, save_source
+
+# ----------------------------------------------------------------------------------------------
+# environments and models
+
+
+def make_venv(family: EnvFamily, params: dict[str, float], cfg: TrainConfig, seed: int,
+              bank: SourceBank | None = None) -> VecEnv:
+    """n_envs Monitor-wrapped copies of one instance -> [SourceActions] -> [VecNormalize]."""
+    venv: VecEnv = make_vec_env(lambda: family.make(params), n_envs=cfg.n_envs, seed=seed, vec_env_cls=DummyVecEnv)
+    if bank is not None:
+        venv = SourceActions(venv, bank)
+    if cfg.normalize_obs or cfg.normalize_reward:
+        venv = VecNormalize(venv, norm_obs=cfg.normalize_obs, norm_reward=cfg.normalize_reward, gamma=cfg.gamma,
+                            norm_obs_keys=["obs"] if bank is not None else None)
+    return venv
+
+
+def build_model(cfg: TrainConfig, venv: VecEnv, seed: int, method: str = "mlp") -> BaseAlgorithm:
+    policy_kwargs: dict[str, Any] = {"net_arch": list(cfg.net_arch), "activation_fn": ACTIVATIONS[cfg.activation]}
+    if method == "mlp":
+        policy: Any = "MlpPolicy"
+    else:
+        policy = MultipolarPolicy
+        policy_kwargs["method"] = method
+    if cfg.algorithm == "ppo":
+        return PPO(policy, venv, seed=seed, policy_kwargs=policy_kwargs, device="cpu", verbose=0, **cfg.sb3_kwargs())
+    raise UserError(f"algorithm {cfg.algorithm} is not available for training")
+
+
+def find_vecnormalize(venv: VecEnv) -> VecNormalize | None:
+    while True:
+        if isinstance(venv, VecNormalize):
+            return venv
+        if not hasattr(venv, "venv"):
+            return None
+        venv = venv.venv
+
+
+def deterministic_actor(model: BaseAlgorithm, cfg: TrainConfig) -> SourceActor:
+    """The trained policy's deterministic action path as plain data (what a zoo file stores)."""
+    policy = model.policy
+    space = model.action_space
+    linears = [m for m in policy.mlp_extractor.policy_net if isinstance(m, nn.Linear)] + [policy.action_net]
+    out = "argmax" if space.__class__.__name__ == "Discrete" else "clip"
+    norm = find_vecnormalize(model.get_env())
+    rms = norm.obs_rms if norm is not None and norm.norm_obs else None
+    return SourceActor(
+        weights=[l.weight.detach().cpu().numpy().copy() for l in linears],
+        biases=[l.bias.detach().cpu().numpy().copy() for l in linears],
+        activation=cfg.activation,
+        output=out,
+        obs_mean=None if rms is None else rms.mean.copy(),
+        obs_var=None if rms is None else rms.var.copy(),
+        obs_clip=norm.clip_obs if rms is not None else 10.0,
+        obs_epsilon=norm.epsilon if rms is not None else 1e-8,
+        action_low=None if out == "argmax" else space.low.astype(np.float32),
+        action_high=None if out == "argmax" else space.high.astype(np.float32),
+    )
+
+
+def env_spaces(family: EnvFamily, params: dict[str, float]) -> tuple[SpaceSpec, SpaceSpec]:
+    env = family.make(params)
+    try:
+        return SpaceSpec.of(env.observation_space, bounds=False), SpaceSpec.of(env.action_space, bounds=True)
+    finally:
+        env.close()
+
+
+def _learn(model: BaseAlgorithm, timesteps: int, report: ProgressFn, extra: Sequence = ()) -> EpisodeLog:
+    episodes = EpisodeLog()
+    model.learn(total_timesteps=timesteps, callback=[episodes, Progress(report, episodes), *extra])
+    return episodes
+
+
+# ----------------------------------------------------------------------------------------------
+# sources
+
+
+@dataclass
+class SourceJob:
+    family: str
+    instance: dict  # Instance.model_dump()
+    seed: int
+    config: dict  # TrainConfig.model_dump()
+    zoo: str
+    entry_id: str
+    overwrite: bool = False
+    instances_file: str | None = None
+
+    @property
+    def label(self) -> str:
+        return self.entry_id
+
+    @property
+    def total_steps(self) -> int:
+        return int(self.config["timesteps"])
+
+
+def source_id(family: str, instance_id: int, seed: int) -> str:
+    return f"{family}-i{instance_id}-s{seed}"
+
+
+def train_source(job: SourceJob, report: ProgressFn) -> dict[str, Any]:
+    family = get_family(job.family)
+    inst = Instance.model_validate(job.instance)
+    cfg = resolve(family, job.config)
+    venv = make_venv(family, inst.params, cfg, job.seed)
+    model = build_model(cfg, venv, job.seed)
+    episodes = _learn(model, cfg.timesteps, report)
+    obs_spec, act_spec = env_spaces(family, inst.params)
+    final = episodes.recent_mean(100)
+    meta = {
+        "id": job.entry_id,
+        "family": family.name,
+        "env_id": family.env_id,
+        "instance": {"id": inst.id, "params": inst.params, "key": inst.key(family.name),
+                     "file": job.instances_file},
+        "algorithm": cfg.algorithm,
+        "hyperparameters": cfg.model_dump(mode="json"),
+        "seed": job.seed,
+        "timesteps": int(model.num_timesteps),
+        "final_return": final,
+        "n_train_episodes": len(episodes.rows),
+        "observation_space": obs_spec.model_dump(),
+        "action_space": act_spec.model_dump(),
+    }
+    path = save_source(job.zoo, deterministic_actor(model, cfg), meta, overwrite=job.overwrite)
+    venv.close()
+    return {"id": job.entry_id, "path": str(path), "final_return": meta["final_return"]}
+
+
+# ----------------------------------------------------------------------------------------------
+# targets
+
+
+@dataclass
+class TransferJob:
+    family: str
+    instance: dict
+    method: str
+    seed: int
+    config: dict
+    sources: list[str]  # zoo ids (empty for "mlp")
+    source_hashes: list[str]
+    zoo: str
+    runs: str
+    name: str
+    snapshots: int = 50  # theta_agg snapshots over training
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def label(self) -> str:
+        return self.name
+
+    @property
+    def total_steps(self) -> int:
+        return int(self.config["timesteps"])
+
+
+def check_sources(family: EnvFamily, target: Instance, entries: Sequence[ZooEntry], method: str,
+                  allow_own: bool = False) -> None:
+    """Refuse sources that cannot be aggregated for this target, with the reason."""
+    if method == "mlp":
+        return
+    if not entries:
+        raise UserError(f"method {method} needs at least one source (--sources a,b,c)")
+    if method == "rpl" and len(entries) != 1:
+        raise UserError(f"rpl is MULTIPOLAR with K=1: give exactly one source, got {len(entries)}")
+    obs_spec, act_spec = env_spaces(family, target.params)
+    ids = [e.meta.id for e in entries]
+    if len(set(ids)) != len(ids):
+        raise UserError(f"--sources lists {next(i for i in ids if ids.count(i) > 1)} more than once")
+    for e in entries:
+        m = e.meta
+        if m.family != family.name:
+            raise UserError(f"source {m.id} is from env {m.family}, the target is {family.name}")
+        if m.observation_space != obs_spec:
+            raise UserError(f"source {m.id} observes {m.observation_space.shape}, the target {obs_spec.shape}")
+        if m.action_space != act_spec:
+            raise UserError(f"source {m.id} acts in a different action space than the target")
+        if not allow_own and same_dynamics(m.instance.params, target.params):
+            raise UserError(f"source {m.id} was trained on the target's own instance "
+                            f"(pass --allow-own-source to use it anyway)")
+
+
+def run_name(family: str, method: str, k: int, instance_id: int, seed: int, fingerprint: dict) -> str:
+    digest = hashlib.sha256(json.dumps(fingerprint, sort_keys=True).encode()).hexdigest()[:8]
+    return f"{family}-{method}-k{k}-i{instance_id}-s{seed}-{digest}"
+
+
+def make_transfer_job(family: EnvFamily, target: Instance, method: str, seed: int, cfg: TrainConfig,
+                      entries: Sequence[ZooEntry], zoo: Zoo, runs: str | Path,
+                      instances_file: str | None = None) -> TransferJob:
+    used = [] if method == "mlp" else list(entries)
+    ids = [e.meta.id for e in used]
+    hashes = [e.meta.content_hash for e in used]
+    config = cfg.model_dump(mode="json")
+    fingerprint = {"params": target.params, "sources": hashes, "config": config, "method": method, "seed": seed}
+    name = run_name(family.name, method, len(used), target.id, seed, fingerprint)
+    return TransferJob(
+        family=family.name, instance=target.model_dump(), method=method, seed=seed, config=config,
+        sources=ids, source_hashes=hashes, zoo=str(zoo.root), runs=str(runs), name=name,
+        meta={"instances_file": instances_file},
+    )
+
+
+def _versions() -> dict[str, str]:
+    return {"multipolar": __version__, "stable_baselines3": stable_baselines3.__version__,
+            "torch": th.__version__, "numpy": np.__version__, "python": platform.python_version()}
+
+
+def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
+    """Train one target; its run folder appears (renamed from `<name>.partial`) only when complete."""
+    family = get_family(job.family)
+    inst = Instance.model_validate(job.instance)
+    cfg = resolve(family, job.config)
+    final_dir = Path(job.runs) / job.name
+    work = Path(job.runs) / f"{job.name}.partial"
+    if work.exists():
+        shutil.rmtree(work)
+    work.mkdir(parents=True)
+    started = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    config = {
+        "name": job.name, "env": family.name, "env_id": family.env_id, "method": job.method,
+        "k": len(job.sources), "seed": job.seed, "timesteps": cfg.timesteps,
+        "target": {"id": inst.id, "params": inst.params, "key": inst.key(family.name),
+                   "instances_file": job.meta.get("instances_file")},
+        "sources": [{"id": i, "content_hash": h} for i, h in zip(job.sources, job.source_hashes)],
+        "zoo": job.zoo, "hyperparameters": job.config, "versions": _versions(),
+    }
+    atomic_write_json(work / "config.json", config)
+    atomic_write_json(work / "status.json", {"status": "running", "started": started})
+    t0 = time.monotonic()
+    try:
+        bank = None
+        if job.method != "mlp":
+            zoo = Zoo(job.zoo)
+            entries = [zoo.load(i) for i in job.sources]
+            if [e.meta.content_hash for e in entries] != job.source_hashes:
+                raise UserError("a source changed in the zoo since the run was planned")
+            bank = SourceBank([e.actor for e in entries])
+        venv = make_venv(family, inst.params, cfg, job.seed, bank)
+        model = build_model(cfg, venv, job.seed, job.method)
+        extra = []
+        snaps = None
+        if job.method != "mlp" and theta_agg(model.policy.action_net) is not None:
+            snaps = Snapshots(lambda: theta_agg(model.policy.action_net), cfg.timesteps // job.snapshots)
+            extra.append(snaps)
+        episodes = _learn(model, cfg.timesteps, report, extra)
+        atomic_write_text(work / "episodes.csv", episodes.csv())
+        if snaps is not None:
+            atomic_write_json(work / "theta_agg.json", {
+                "timesteps": snaps.timesteps, "theta_agg": [v.tolist() for v in snaps.values]})
+        save_target_policy(work / "policy.safetensors", model, config)
+        venv.close()
+        status = {"status": "done", "started": started,
+                  "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                  "timesteps": int(model.num_timesteps), "episodes": len(episodes.rows),
+                  "wall_seconds": round(time.monotonic() - t0, 2),
+                  "final_return": episodes.recent_mean(100)}
+        atomic_write_json(work / "status.json", status)
+    except BaseException as e:
+        atomic_write_json(work / "status.json", {"status": "failed", "started": started, "error": str(e)})
+        raise
+    if final_dir.exists():
+        shutil.rmtree(final_dir)
+    work.rename(final_dir)
+    return {"name": job.name, "path": str(final_dir), "final_return": status["final_return"]}
+
+
+def save_target_policy(path: Path, model: BaseAlgorithm, config: dict) -> None:
+    """The trained target as safetensors: policy weights, its observation statistics, its config."""
+    tensors = {f"policy.{k}": v.detach().cpu().contiguous().numpy() for k, v in model.policy.state_dict().items()}
+    norm = find_vecnormalize(model.get_env())
+    if norm is not None and norm.norm_obs:
+        rms = norm.obs_rms["obs"] if isinstance(norm.obs_rms, dict) else norm.obs_rms
+        tensors["obs_norm.mean"] = rms.mean.astype(np.float64)
+        tensors["obs_norm.var"] = rms.var.astype(np.float64)
+    meta = {"multipolar": json.dumps({"format": "multipolar.target", "format_version": 1, **config})}
+    atomic_write(path, lambda p: save_file(tensors, str(p), metadata=meta))
+
+
+JOB_RUNNERS: dict[type, Callable[[Any, ProgressFn], dict[str, Any]]] = {
+    SourceJob: train_source,
+    TransferJob: run_transfer,
+}
+
+
+def execute(job: Any, report: ProgressFn) -> dict[str, Any]:
+    return JOB_RUNNERS[type(job)](job, report)

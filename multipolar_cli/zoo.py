@@ -1,0 +1,271 @@
+"""The zoo: frozen source policies as self-describing safetensors files.
+
+A file holds the deterministic actor's layers (`layers.<l>.weight/bias`), optionally its own
+observation statistics (`obs_norm.mean/var`), and JSON metadata validated by `SourceMeta`.
+Loading parses a header and raw arrays only: no pickle, no `torch.load`, no code from the file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from gymnasium import spaces
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from safetensors import safe_open
+from safetensors.numpy import save_file
+
+from multipolar_cli import __version__
+from multipolar_cli.errors import UserError
+from multipolar_cli.fileio import atomic_write
+from multipolar_cli.sources import SourceActor
+from multipolar_cli.validation import one_line
+
+FORMAT = "multipolar.source"
+FORMAT_VERSION = 1
+META_KEY = "multipolar"
+ID_PATTERN = r"^[a-z0-9][a-z0-9_.-]{0,127}$"
+
+
+class InstanceRef(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    id: int
+    params: dict[str, float]
+    key: str  # hash of family + params: the dynamics' identity, whatever file they came from
+    file: str | None = None  # name of the instances file it was sampled into
+
+
+class Architecture(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    hidden: list[int]
+    activation: Literal["tanh", "relu"]
+    output: Literal["argmax", "clip", "tanh"]
+
+
+class ObsNorm(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    enabled: bool
+    clip: float = Field(gt=0)
+    epsilon: float = Field(gt=0)
+
+
+class SpaceSpec(BaseModel):
+    """Enough of a gymnasium space to decide whether a source fits a target."""
+
+    model_config = ConfigDict(extra="forbid")
+    kind: Literal["box", "discrete"]
+    shape: list[int]
+    n: int | None = None
+    low: list[float] | None = None  # box actions only (observations may be unbounded)
+    high: list[float] | None = None
+
+    @classmethod
+    def of(cls, space: spaces.Space, bounds: bool) -> SpaceSpec:
+        if isinstance(space, spaces.Discrete):
+            return cls(kind="discrete", shape=[], n=int(space.n))
+        if isinstance(space, spaces.Box):
+            if bounds:
+                return cls(kind="box", shape=list(space.shape), low=space.low.tolist(), high=space.high.tolist())
+            return cls(kind="box", shape=list(space.shape))
+        raise UserError(f"unsupported space {space}")
+
+
+class SourceMeta(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    format: Literal["multipolar.source"] = FORMAT
+    format_version: Literal[1] = FORMAT_VERSION
+    id: str = Field(pattern=ID_PATTERN)
+    family: str
+    env_id: str
+    instance: InstanceRef
+    algorithm: Literal["ppo", "sac"]
+    hyperparameters: dict[str, Any]
+    seed: int
+    timesteps: int = Field(gt=0)
+    final_return: float | None  # mean of the last 100 training episodes (paper, Figure 4); None if none ended
+    n_train_episodes: int = Field(ge=0)
+    architecture: Architecture
+    obs_norm: ObsNorm
+    observation_space: SpaceSpec
+    action_space: SpaceSpec
+    tool_version: str
+    created: datetime
+    content_hash: str = Field(pattern=r"^sha256:[0-9a-f]{64}$")
+
+
+@dataclass(frozen=True)
+class ZooEntry:
+    meta: SourceMeta
+    actor: SourceActor
+    path: Path
+
+
+def content_hash(tensors: dict[str, np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for name in sorted(tensors):
+        t = np.ascontiguousarray(tensors[name])
+        h.update(f"{name}|{t.dtype.str}|{t.shape}|".encode())
+        h.update(t.tobytes())
+    return "sha256:" + h.hexdigest()
+
+
+def actor_tensors(actor: SourceActor) -> dict[str, np.ndarray]:
+    tensors: dict[str, np.ndarray] = {}
+    for l, (w, b) in enumerate(zip(actor.weights, actor.biases)):
+        tensors[f"layers.{l}.weight"] = np.ascontiguousarray(w, dtype=np.float32)
+        tensors[f"layers.{l}.bias"] = np.ascontiguousarray(b, dtype=np.float32)
+    if actor.obs_mean is not None:
+        tensors["obs_norm.mean"] = np.ascontiguousarray(actor.obs_mean, dtype=np.float64)
+        tensors["obs_norm.var"] = np.ascontiguousarray(actor.obs_var, dtype=np.float64)
+    return tensors
+
+
+def save_source(zoo_dir: str | Path, actor: SourceActor, meta: dict[str, Any], overwrite: bool = False) -> Path:
+    """Validate, hash and write a zoo entry atomically as `<zoo_dir>/<id>.safetensors`."""
+    tensors = actor_tensors(actor)
+    meta = {
+        **meta,
+        "architecture": {"hidden": actor.hidden, "activation": actor.activation, "output": actor.output},
+        "obs_norm": {"enabled": actor.obs_mean is not None, "clip": actor.obs_clip, "epsilon": actor.obs_epsilon},
+        "tool_version": __version__,
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "content_hash": content_hash(tensors),
+    }
+    validated = SourceMeta.model_validate(meta)
+    path = Path(zoo_dir) / f"{validated.id}.safetensors"
+    if path.exists() and not overwrite:
+        raise UserError(f"zoo entry {validated.id} already exists in {zoo_dir} (pass --overwrite to replace it)")
+    header = {META_KEY: validated.model_dump_json()}
+    atomic_write(path, lambda p: save_file(tensors, str(p), metadata=header))
+    return path
+
+
+def _read(path: Path) -> tuple[SourceMeta, dict[str, np.ndarray] | None]:
+    name = path.stem
+    try:
+        with safe_open(str(path), framework="np") as f:
+            header = f.metadata() or {}
+            if META_KEY not in header:
+                raise UserError(f"zoo entry {name}: no multipolar metadata in {path}")
+            try:
+                meta = SourceMeta.model_validate_json(header[META_KEY])
+            except ValidationError as e:
+                raise UserError(f"zoo entry {name}: metadata fails validation: {one_line(e)}") from None
+            return meta, {k: f.get_tensor(k) for k in f.keys()}
+    except UserError:
+        raise
+    except Exception as e:  # safetensors reports truncation/corruption as SafetensorError or OSError
+        first = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise UserError(f"zoo entry {name}: {path} is not a readable safetensors file ({first})") from None
+
+
+def load_source(path: str | Path) -> ZooEntry:
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"zoo entry {path.stem}: {path} does not exist")
+    meta, tensors = _read(path)
+    if content_hash(tensors) != meta.content_hash:
+        raise UserError(f"zoo entry {meta.id}: content hash mismatch, the file is corrupt")
+    if meta.id != path.stem:
+        raise UserError(f"zoo entry {path.stem}: file name does not match its id {meta.id!r}")
+    arch = meta.architecture
+    n_layers = len(arch.hidden) + 1
+    expected = {f"layers.{l}.{p}" for l in range(n_layers) for p in ("weight", "bias")}
+    if meta.obs_norm.enabled:
+        expected |= {"obs_norm.mean", "obs_norm.var"}
+    if set(tensors) != expected:
+        raise UserError(f"zoo entry {meta.id}: tensors {sorted(tensors)} do not match its architecture")
+    act = meta.action_space
+    try:
+        actor = SourceActor(
+            weights=[tensors[f"layers.{l}.weight"] for l in range(n_layers)],
+            biases=[tensors[f"layers.{l}.bias"] for l in range(n_layers)],
+            activation=arch.activation,
+            output=arch.output,
+            obs_mean=tensors.get("obs_norm.mean"),
+            obs_var=tensors.get("obs_norm.var"),
+            obs_clip=meta.obs_norm.clip,
+            obs_epsilon=meta.obs_norm.epsilon,
+            action_low=None if act.low is None else np.asarray(act.low, dtype=np.float32),
+            action_high=None if act.high is None else np.asarray(act.high, dtype=np.float32),
+        )
+    except ValueError as e:
+        raise UserError(f"zoo entry {meta.id}: {e}") from None
+    if actor.hidden != arch.hidden:
+        raise UserError(f"zoo entry {meta.id}: layer sizes {actor.hidden} differ from metadata {arch.hidden}")
+    if [actor.obs_dim] != meta.observation_space.shape:
+        raise UserError(f"zoo entry {meta.id}: first layer takes {actor.obs_dim} inputs, metadata says {meta.observation_space.shape}")
+    d = act.n if act.kind == "discrete" else int(np.prod(act.shape))
+    if actor.action_dim != d:
+        raise UserError(f"zoo entry {meta.id}: last layer gives {actor.action_dim} outputs for an action space of {d}")
+    if (act.kind == "discrete") != (arch.output == "argmax"):
+        raise UserError(f"zoo entry {meta.id}: output rule {arch.output} does not fit a {act.kind} action space")
+    return ZooEntry(meta=meta, actor=actor, path=path)
+
+
+def read_meta(path: str | Path) -> SourceMeta:
+    """Metadata only (for listing); `load_source` does the full check."""
+    return _read(Path(path))[0]
+
+
+def shipped_zoo() -> Path:
+    """The zoo shipped with the tool: inside an installed wheel, or the repository's `zoo/`."""
+    env = os.environ.get("MULTIPOLAR_ZOO")
+    if env:
+        return Path(env)
+    packaged = resources.files("multipolar_cli") / "_zoo"
+    if packaged.is_dir():
+        return Path(str(packaged))
+    return Path(__file__).resolve().parent.parent / "zoo"
+
+
+class Zoo:
+    """A directory of `<id>.safetensors` entries."""
+
+    def __init__(self, root: str | Path | None = None):
+        self.root = Path(root) if root is not None else shipped_zoo()
+
+    def path(self, entry_id: str) -> Path:
+        if not re.match(ID_PATTERN, entry_id):
+            raise UserError(f"invalid zoo id {entry_id!r}")
+        return self.root / f"{entry_id}.safetensors"
+
+    def ids(self) -> list[str]:
+        if not self.root.is_dir():
+            return []
+        return sorted(p.stem for p in self.root.glob("*.safetensors"))
+
+    def load(self, entry_id: str) -> ZooEntry:
+        path = self.path(entry_id)
+        if not path.is_file():
+            raise UserError(f"zoo entry {entry_id!r} not found in {self.root}")
+        return load_source(path)
+
+    def list(self, family: str | None = None) -> list[SourceMeta]:
+        metas = [read_meta(self.root / f"{i}.safetensors") for i in self.ids()]
+        return [m for m in metas if family is None or m.family == family]
+
+
+def summary(meta: SourceMeta) -> dict[str, Any]:
+    return {
+        "id": meta.id,
+        "env": meta.family,
+        "instance_id": meta.instance.id,
+        "seed": meta.seed,
+        "algorithm": meta.algorithm,
+        "timesteps": meta.timesteps,
+        "final_return": meta.final_return,
+        "params": meta.instance.params,
+    }
+
+
+def describe(meta: SourceMeta) -> str:
+    return json.dumps(json.loads(meta.model_dump_json()), indent=2)

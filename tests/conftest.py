@@ -1,0 +1,43 @@
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch as th
+
+th.set_num_threads(1)
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def run_cli(*args: str, cwd: Path | None = None, check: bool = False) -> subprocess.CompletedProcess:
+    """The real console entry point in a fresh interpreter (exit codes, stdout/stderr as users see them)."""
+    env = {**os.environ, "COLUMNS": "200", "PYTHONWARNINGS": "ignore"}
+    proc = subprocess.run([sys.executable, "-m", "multipolar_cli", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=600)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"multipolar {' '.join(args)} failed ({proc.returncode}):\n{proc.stderr}")
+    return proc
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(0)
+
+
+@pytest.fixture(scope="session")
+def tiny_zoo(tmp_path_factory) -> dict:
+    """A small real zoo: CartPole sources on instances 0-3 and one Acrobot source, 1024 steps each."""
+    root = tmp_path_factory.mktemp("tinyzoo")
+    cp, ac, zoo = root / "cp.json", root / "ac.json", root / "zoo"
+    run_cli("sample-envs", "cartpole", "-n", "6", "--seed", "3", "-o", str(cp), check=True)
+    run_cli("sample-envs", "acrobot", "-n", "2", "--seed", "3", "-o", str(ac), check=True)
+    run_cli("train-source", "--instances", str(cp), "--ids", "0-3", "--seeds", "1", "--timesteps", "1024",
+            "--zoo", str(zoo), check=True)
+    run_cli("train-source", "--instances", str(ac), "--ids", "0", "--seeds", "1", "--timesteps", "1024",
+            "--zoo", str(zoo), "--set", "n_envs=4", "--set", "n_steps=64", "--set", "batch_size=64", check=True)
+    return {"root": root, "cartpole": cp, "acrobot": ac, "zoo": zoo,
+            "sources": [f"cartpole-i{i}-s1" for i in range(4)], "acrobot_source": "acrobot-i0-s1"}

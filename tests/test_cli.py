@@ -1,0 +1,231 @@
+"""The command line end to end, with tiny budgets, and every bad-input case of the contract."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import run_cli
+
+
+def files_under(path: Path) -> set[Path]:
+    return {p for p in path.rglob("*")} if path.exists() else set()
+
+
+def assert_user_error(proc, fragment: str):
+    assert proc.returncode == 2, proc.stderr
+    lines = [l for l in proc.stderr.strip().splitlines() if l.strip()]
+    assert len(lines) == 1, proc.stderr  # one line, no traceback
+    assert lines[0].startswith("error: ") and fragment in lines[0], lines[0]
+    assert "Traceback" not in proc.stderr
+
+
+def test_sample_envs_same_seed_same_file(tmp_path):
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    run_cli("sample-envs", "cartpole", "-n", "4", "--seed", "9", "-o", str(a), check=True)
+    run_cli("sample-envs", "cartpole", "-n", "4", "--seed", "9", "-o", str(b), "--range", "length=0.5:1.5", check=True)
+    run_cli("sample-envs", "cartpole", "-n", "4", "--seed", "9", "-o", str(b), check=True)
+    assert a.read_bytes() == b.read_bytes()
+
+
+def test_zoo_list_and_show(tiny_zoo):
+    proc = run_cli("zoo", "list", "--zoo", str(tiny_zoo["zoo"]), "--json", check=True)
+    rows = json.loads(proc.stdout)
+    assert {r["id"] for r in rows} == {*tiny_zoo["sources"], tiny_zoo["acrobot_source"]}
+    for r in rows:
+        assert {"id", "env", "instance_id", "final_return"} <= set(r)
+    only = json.loads(run_cli("zoo", "list", "--env", "acrobot", "--zoo", str(tiny_zoo["zoo"]), "--json",
+                              check=True).stdout)
+    assert [r["id"] for r in only] == [tiny_zoo["acrobot_source"]]
+    shown = json.loads(run_cli("zoo", "show", "cartpole-i2-s1", "--zoo", str(tiny_zoo["zoo"]), check=True).stdout)
+    assert shown["instance"]["id"] == 2 and shown["algorithm"] == "ppo"
+    assert shown["hyperparameters"]["n_epochs"] == 20 and shown["timesteps"] >= 1024
+    assert shown["architecture"] == {"hidden": [64, 64], "activation": "tanh", "output": "argmax"}
+
+
+def test_shipped_zoo_is_found_from_any_directory(tmp_path):
+    rows = json.loads(run_cli("zoo", "list", "--json", cwd=tmp_path, check=True).stdout)
+    envs = {r["env"] for r in rows}
+    assert {"cartpole", "acrobot"} <= envs
+    assert sum(r["env"] == "cartpole" for r in rows) >= 8 and sum(r["env"] == "acrobot" for r in rows) >= 8
+    assert len({(r["env"], r["instance_id"]) for r in rows}) == len(rows)  # distinct instances
+
+
+def test_transfer_and_report_end_to_end(tiny_zoo, tmp_path):
+    runs = tmp_path / "runs"
+    srcs = ",".join(tiny_zoo["sources"])
+    proc = run_cli("transfer", "--instances", str(tiny_zoo["cartpole"]), "--target", "4,5", "--sources", srcs,
+                   "--method", "multipolar", "--timesteps", "600", "--seed", "1,2", "--runs", str(runs),
+                   "--zoo", str(tiny_zoo["zoo"]), "-j", "2", "--set", "n_envs=2", "--set", "batch_size=64")
+    assert proc.returncode == 0, proc.stderr
+    dirs = sorted(p for p in runs.iterdir() if p.is_dir())
+    assert len(dirs) == 4 and not any(p.name.endswith(".partial") for p in dirs)
+    d = dirs[0]
+    assert {p.name for p in d.iterdir()} == {"config.json", "status.json", "episodes.csv", "theta_agg.json",
+                                             "policy.safetensors"}
+    cfg = json.loads((d / "config.json").read_text())
+    assert cfg["method"] == "multipolar" and cfg["k"] == 4 and len(cfg["sources"]) == 4
+    assert json.loads((d / "status.json").read_text())["status"] == "done"
+    lines = (d / "episodes.csv").read_text().splitlines()
+    assert lines[0] == "timestep,env,return,length" and len(lines) > 5
+    steps = [int(l.split(",")[0]) for l in lines[1:]]
+    assert steps == sorted(steps) and steps[-1] <= 600 + 64
+    theta = json.loads((d / "theta_agg.json").read_text())
+    assert theta["timesteps"][0] == 0 and len(theta["theta_agg"][0]) == 4 and len(theta["theta_agg"][0][0]) == 2
+
+    rpl = run_cli("transfer", "--instances", str(tiny_zoo["cartpole"]), "--target", "4", "--sources",
+                  tiny_zoo["sources"][0], "--method", "rpl,mlp", "--timesteps", "600", "--seed", "1",
+                  "--runs", str(runs), "--zoo", str(tiny_zoo["zoo"]), "--set", "n_envs=2", "--set", "batch_size=64")
+    assert rpl.returncode == 0, rpl.stderr
+
+    rep = run_cli("report", str(runs), "--at", "300,600", "--format", "json", check=True)
+    rows = json.loads(rep.stdout)
+    groups = {(r["method"], r["K"]) for r in rows}
+    assert groups == {("mlp", 0), ("rpl", 1), ("multipolar", 4)}
+    mp = [r for r in rows if r["method"] == "multipolar" and r["at"] == 600][0]
+    assert mp["n_runs"] == 4 and mp["lo"] <= mp["mean"] <= mp["hi"]
+    md = run_cli("report", str(runs), "--at", "600", "--format", "markdown", check=True).stdout
+    assert "multipolar (K=4)" in md
+    table = run_cli("report", str(runs), "--at", "600", check=True).stdout
+    assert "mlp" in table and "(" in table
+
+
+def test_same_seed_same_run(tiny_zoo, tmp_path):
+    args = ["transfer", "--instances", str(tiny_zoo["cartpole"]), "--target", "5", "--sources",
+            ",".join(tiny_zoo["sources"][:2]), "--method", "multipolar", "--timesteps", "512", "--seed", "3",
+            "--zoo", str(tiny_zoo["zoo"]), "--set", "n_envs=2", "--set", "batch_size=64"]
+    run_cli(*args, "--runs", str(tmp_path / "a"), check=True)
+    run_cli(*args, "--runs", str(tmp_path / "b"), check=True)
+    (da,), (db,) = list((tmp_path / "a").iterdir()), list((tmp_path / "b").iterdir())
+    assert da.name == db.name
+    assert (da / "episodes.csv").read_text() == (db / "episodes.csv").read_text()
+    assert (da / "theta_agg.json").read_text() == (db / "theta_agg.json").read_text()
+
+
+# ---------------------------------------------------------------------------------------------
+# bad input: one-line error, exit code 2, nothing written
+
+
+@pytest.fixture
+def transfer_args(tiny_zoo, tmp_path):
+    def make(**over):
+        a = {"--instances": str(tiny_zoo["cartpole"]), "--target": "4", "--sources": ",".join(tiny_zoo["sources"]),
+             "--method": "multipolar", "--timesteps": "256", "--seed": "1", "--runs": str(tmp_path / "runs"),
+             "--zoo": str(tiny_zoo["zoo"])}
+        a.update(over)
+        return ["transfer", *[x for kv in a.items() for x in kv]]
+    return make
+
+
+def test_bad_env_and_n(tmp_path):
+    out = tmp_path / "x.json"
+    assert_user_error(run_cli("sample-envs", "pong", "-n", "3", "-o", str(out)), "unknown env 'pong'")
+    assert_user_error(run_cli("sample-envs", "cartpole", "-n", "0", "-o", str(out)), "positive")
+    assert_user_error(run_cli("sample-envs", "cartpole", "-n", "-2", "-o", str(out)), "positive")
+    assert_user_error(run_cli("sample-envs", "cartpole", "-n", "3", "-o", str(out), "--range", "length=3:1"),
+                      "invalid range")
+    assert not out.exists()
+
+
+def test_bad_timesteps_and_unknown_method(transfer_args, tmp_path):
+    assert_user_error(run_cli(*transfer_args(**{"--timesteps": "0"})), "timesteps")
+    assert_user_error(run_cli(*transfer_args(**{"--method": "dqn"})), "unknown method 'dqn'")
+    assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("sources,fragment", [
+    ("", "empty or malformed"),
+    ("a,,b", "empty or malformed"),
+    (",", "empty or malformed"),
+    ("cartpole-i0-s1,nope-i9-s9", "not found"),
+])
+def test_bad_sources_lists(transfer_args, tmp_path, sources, fragment):
+    assert_user_error(run_cli(*transfer_args(**{"--sources": sources})), fragment)
+    assert not (tmp_path / "runs").exists()
+
+
+def test_sources_from_another_family(transfer_args, tiny_zoo, tmp_path):
+    srcs = f"{tiny_zoo['sources'][0]},{tiny_zoo['acrobot_source']}"
+    assert_user_error(run_cli(*transfer_args(**{"--sources": srcs})), "is from env acrobot")
+    assert not (tmp_path / "runs").exists()
+
+
+def test_own_instance_source_is_refused(transfer_args, tmp_path):
+    assert_user_error(run_cli(*transfer_args(**{"--target": "2"})), "target's own instance")
+    assert not (tmp_path / "runs").exists()
+
+
+def test_rpl_needs_exactly_one_source(transfer_args):
+    assert_user_error(run_cli(*transfer_args(**{"--method": "rpl"})), "exactly one source")
+
+
+def _copy_zoo(tiny_zoo, tmp_path) -> Path:
+    import shutil
+
+    zoo = tmp_path / "zoo"
+    shutil.copytree(tiny_zoo["zoo"], zoo)
+    return zoo
+
+
+def test_corrupt_truncated_and_invalid_entries(transfer_args, tiny_zoo, tmp_path):
+    from tests.test_sources_zoo import rewrite
+
+    zoo = _copy_zoo(tiny_zoo, tmp_path)
+    p = zoo / "cartpole-i0-s1.safetensors"
+    p.write_bytes(p.read_bytes()[:-100])  # truncated
+    assert_user_error(run_cli(*transfer_args(**{"--zoo": str(zoo)})), "not a readable safetensors file")
+    p.write_bytes(b"garbage" * 50)  # corrupt
+    assert_user_error(run_cli(*transfer_args(**{"--zoo": str(zoo)})), "not a readable safetensors file")
+    assert_user_error(run_cli("zoo", "show", "cartpole-i0-s1", "--zoo", str(zoo)), "not a readable")
+    q = zoo / "cartpole-i1-s1.safetensors"
+    rewrite(q, mutate_meta=lambda m: m.update(timesteps=-5))  # metadata fails validation
+    srcs = "cartpole-i1-s1,cartpole-i2-s1"
+    assert_user_error(run_cli(*transfer_args(**{"--zoo": str(zoo), "--sources": srcs})), "fails validation")
+    assert not (tmp_path / "runs").exists()
+
+
+def test_space_mismatch_is_refused(transfer_args, tiny_zoo, tmp_path):
+    import numpy as np
+
+    from tests.test_sources_zoo import rewrite
+
+    zoo = _copy_zoo(tiny_zoo, tmp_path)
+    q = zoo / "cartpole-i1-s1.safetensors"
+
+    def widen(t):  # a source built for 5 observations
+        t["layers.0.weight"] = np.concatenate([t["layers.0.weight"], t["layers.0.weight"][:, :1]], axis=1)
+
+    rewrite(q, mutate_meta=lambda m: m["observation_space"].update(shape=[5]), mutate_tensors=widen, keep_hash=False)
+    assert_user_error(run_cli(*transfer_args(**{"--zoo": str(zoo)})), "observes [5]")
+
+    def three_actions(t):
+        t["layers.2.weight"] = np.concatenate([t["layers.2.weight"], t["layers.2.weight"][:1]], axis=0)
+        t["layers.2.bias"] = np.concatenate([t["layers.2.bias"], t["layers.2.bias"][:1]])
+
+    q2 = zoo / "cartpole-i2-s1.safetensors"
+    rewrite(q2, mutate_meta=lambda m: m["action_space"].update(n=3), mutate_tensors=three_actions, keep_hash=False)
+    assert_user_error(run_cli(*transfer_args(**{"--zoo": str(zoo), "--sources": "cartpole-i2-s1"})),
+                      "different action space")
+    assert not (tmp_path / "runs").exists()
+
+
+def test_report_on_missing_or_empty_folder(tmp_path):
+    assert_user_error(run_cli("report", str(tmp_path / "nope")), "does not exist")
+    (tmp_path / "empty").mkdir()
+    assert_user_error(run_cli("report", str(tmp_path / "empty")), "no finished runs")
+    assert_user_error(run_cli("report", str(tmp_path / "empty"), "--format", "xml"), "unknown --format")
+
+
+def test_train_source_refuses_to_overwrite(tiny_zoo, tmp_path):
+    zoo = _copy_zoo(tiny_zoo, tmp_path)
+    before = {p: p.stat().st_mtime_ns for p in zoo.iterdir()}
+    proc = run_cli("train-source", "--instances", str(tiny_zoo["cartpole"]), "--ids", "0", "--seeds", "1",
+                   "--timesteps", "256", "--zoo", str(zoo))
+    assert_user_error(proc, "already exists")
+    assert {p: p.stat().st_mtime_ns for p in zoo.iterdir()} == before
+    assert_user_error(run_cli("train-source", "--instances", str(tiny_zoo["cartpole"]), "--ids", "99",
+                              "--zoo", str(zoo)), "no instance 99")
+    assert_user_error(run_cli("train-source", "--instances", str(tiny_zoo["cartpole"]), "--ids", "0",
+                              "--seeds", "5", "--zoo", str(zoo), "--set", "gamma=7"), "invalid hyperparameters")

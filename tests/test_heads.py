@@ -1,0 +1,96 @@
+"""Equations 2-3 against hand-computed numbers, in the discrete and the continuous form."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+
+from multipolar_cli.heads import MultipolarHead
+
+
+def make_head(k, d, h, **opts):
+    head = MultipolarHead(h, k, d, **opts)
+    return head
+
+
+def latent(h_vals, a_vals):
+    h = th.tensor(h_vals, dtype=th.float32)
+    a = th.tensor(a_vals, dtype=th.float32)
+    return th.cat([h, a.flatten(1)], dim=1)
+
+
+def test_initial_state_is_ones_and_small_residual():
+    head = make_head(4, 3, 8)
+    assert th.equal(head.theta_agg, th.ones(4, 3))
+    assert head.theta_agg.requires_grad
+    # orthogonal init with gain 0.01: rows of norm 0.01
+    assert th.allclose(head.aux.weight.norm(dim=1), th.full((3,), 0.01), atol=1e-6)
+    assert th.equal(head.aux.bias, th.zeros(3))
+
+
+def test_discrete_one_hot_aggregation_by_hand():
+    head = make_head(2, 3, 2)
+    with th.no_grad():
+        head.theta_agg.copy_(th.tensor([[1.0, 2.0, 0.5], [0.0, 1.0, 3.0]]))
+        head.aux.weight.copy_(th.tensor([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]))
+        head.aux.bias.copy_(th.tensor([0.1, 0.2, 0.3]))
+    # source 1 picks action 0, source 2 picks action 2 (one-hot rows)
+    x = latent([[0.5, -1.0]], [[[1, 0, 0], [0, 0, 1]]])
+    # F_agg = 1/2 * ([1,0,0] + [0,0,3]) = [0.5, 0, 1.5]; F_aux = [0.5+0.1, -1+0.2, -0.5+0.3]
+    expected = th.tensor([[0.5 + 0.6, 0.0 - 0.8, 1.5 - 0.2]])
+    assert th.allclose(head(x), expected, atol=1e-6)
+
+
+def test_continuous_aggregation_by_hand():
+    head = make_head(3, 2, 1)
+    with th.no_grad():
+        head.theta_agg.copy_(th.tensor([[1.0, -1.0], [2.0, 0.0], [0.5, 4.0]]))
+        head.aux.weight.copy_(th.tensor([[2.0], [-3.0]]))
+        head.aux.bias.zero_()
+    a = [[[0.2, -0.4], [0.6, 1.0], [-1.0, 0.5]], [[0.0, 0.0], [1.0, 1.0], [1.0, -1.0]]]
+    x = latent([[0.1], [-0.2]], a)
+    # row 0: theta*A = [[0.2, 0.4], [1.2, 0], [-0.5, 2.0]] -> mean [0.3, 0.8]; aux [0.2, -0.3]
+    # row 1: theta*A = [[0, 0], [2, 0], [0.5, -4]] -> mean [2.5/3, -4/3]; aux [-0.4, 0.6]
+    expected = th.tensor([[0.5, 0.5], [2.5 / 3 - 0.4, -4 / 3 + 0.6]])
+    assert th.allclose(head(x), expected, atol=1e-6)
+
+
+def test_untrained_head_is_mean_of_sources_when_residual_is_zero(rng):
+    head = make_head(5, 4, 16)
+    with th.no_grad():
+        head.aux.weight.zero_()
+    a = rng.normal(size=(7, 5, 4))
+    x = latent(rng.normal(size=(7, 16)), a)
+    assert th.allclose(head(x), th.tensor(a.mean(axis=1), dtype=th.float32), atol=1e-6)
+
+
+def test_fixed_agg_ablation_keeps_ones_out_of_the_optimiser():
+    head = make_head(3, 2, 4, adaptive_agg=False)
+    assert "theta_agg" not in dict(head.named_parameters())
+    assert th.equal(head.theta_agg, th.ones(3, 2))
+
+
+def test_state_independent_residual_ablation(rng):
+    head = make_head(2, 2, 3, state_aux=False)
+    with th.no_grad():
+        head.aux_bias.copy_(th.tensor([0.25, -0.5]))
+    a = [[[1.0, 0.0], [0.0, 1.0]]] * 2
+    x = latent([[1.0, 2.0, 3.0], [-9.0, 4.0, 0.0]], a)
+    out = head(x)
+    assert th.allclose(out, th.tensor([[0.75, 0.0], [0.75, 0.0]]), atol=1e-6)  # no dependence on h
+
+
+def test_gradients_reach_theta_agg_per_source_and_action():
+    head = make_head(2, 2, 1)
+    x = latent([[0.0]], [[[1.0, 0.0], [0.0, 3.0]]])
+    head(x).sum().backward()
+    # dF_j / dtheta_kj = A_kj / K
+    assert th.allclose(head.theta_agg.grad, th.tensor([[0.5, 0.0], [0.0, 1.5]]))
+
+
+@pytest.mark.parametrize("k", [1, 4, 64])
+def test_shapes(k, rng):
+    head = make_head(k, 3, 8)
+    x = latent(rng.normal(size=(5, 8)), rng.normal(size=(5, k, 3)))
+    assert head(x).shape == (5, 3)

@@ -1,0 +1,107 @@
+"""MultipolarPolicy inside SB3's PPO: discrete logits and Gaussian means follow Eq. 2-3."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3 import PPO
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+from multipolar_cli.policies import MultipolarPolicy
+from multipolar_cli.sources import SourceActions, SourceBank
+from tests.test_sources_zoo import random_actor
+
+
+def cartpole_env(bank, n_envs=2, normalize=False):
+    venv = SourceActions(make_vec_env("CartPole-v1", n_envs=n_envs, seed=0, vec_env_cls=DummyVecEnv), bank)
+    return VecNormalize(venv, norm_obs_keys=["obs"]) if normalize else venv
+
+
+def pendulum_env(bank, n_envs=2):
+    return SourceActions(make_vec_env("Pendulum-v1", n_envs=n_envs, seed=0, vec_env_cls=DummyVecEnv), bank)
+
+
+def obs_tensor(model, obs):
+    return model.policy.obs_to_tensor(obs)[0]
+
+
+@pytest.mark.parametrize("method", ["multipolar", "multipolar-fixed-agg", "multipolar-no-aux-state"])
+def test_discrete_policy_logits_are_eq3(rng, method):
+    bank = SourceBank([random_actor(rng) for _ in range(3)])
+    env = cartpole_env(bank, normalize=True)
+    model = PPO(MultipolarPolicy, env, n_steps=16, batch_size=32, n_epochs=2, seed=0,
+                policy_kwargs=dict(net_arch=[32, 32], method=method))
+    model.learn(64)
+    head = model.policy.action_net
+    obs = env.reset()
+    with th.no_grad():
+        t = obs_tensor(model, obs)
+        dist = model.policy.get_distribution(t)
+        a = t["sources"]
+        if method == "multipolar-no-aux-state":
+            aux = head.aux_bias.expand(a.shape[0], -1)
+        else:
+            aux = head.aux(model.policy.mlp_extractor.mlp.forward_actor(t["obs"]))
+        logits = (head.theta_agg * a).mean(1) + aux
+    np.testing.assert_allclose(dist.distribution.probs.numpy(), th.softmax(logits, -1).numpy(), atol=1e-6)
+    # the sources saw raw observations: A_t equals the bank on the unnormalised obs
+    np.testing.assert_array_equal(obs["sources"], bank(env.get_original_obs()["obs"]))
+    if method == "multipolar-fixed-agg":
+        assert th.equal(head.theta_agg, th.ones(3, 2))
+    else:
+        assert not th.equal(head.theta_agg, th.ones(3, 2))  # learned
+
+
+def test_untrained_target_follows_the_mean_of_its_sources(rng):
+    bank = SourceBank([random_actor(rng) for _ in range(4)])
+    env = cartpole_env(bank, n_envs=64)
+    model = PPO(MultipolarPolicy, env, seed=0, policy_kwargs=dict(net_arch=[64, 64]))
+    obs = env.reset()
+    with th.no_grad():
+        dist = model.policy.get_distribution(obs_tensor(model, obs))
+    expected = th.softmax(th.tensor(obs["sources"].mean(1)), -1).numpy()
+    # F_aux starts at ~0 (gain 0.01): probabilities within ~1 % of softmax(mean of one-hot source actions)
+    np.testing.assert_allclose(dist.distribution.probs.numpy(), expected, atol=0.02)
+
+
+def test_continuous_ppo_mean_is_eq3_and_log_std_state_independent(rng):
+    actors = [random_actor(rng, obs_dim=3, d=1, output="clip") for _ in range(2)]
+    for a in actors:  # Pendulum's torque bounds
+        a.action_low, a.action_high = np.full(1, -2, np.float32), np.full(1, 2, np.float32)
+    bank = SourceBank(actors)
+    env = pendulum_env(bank)
+    model = PPO(MultipolarPolicy, env, n_steps=32, batch_size=64, n_epochs=2, seed=0,
+                policy_kwargs=dict(net_arch=[16, 16]))
+    model.learn(128)
+    obs = env.reset()
+    assert np.all(np.abs(obs["sources"]) <= 2.0)  # clipped to the action bounds before aggregation
+    with th.no_grad():
+        t = obs_tensor(model, obs)
+        dist = model.policy.get_distribution(t)
+        head = model.policy.action_net
+        mean = (head.theta_agg * t["sources"]).mean(1) + head.aux(model.policy.mlp_extractor.mlp.forward_actor(t["obs"]))
+    np.testing.assert_allclose(dist.distribution.mean.numpy(), mean.numpy(), atol=1e-6)
+    std = dist.distribution.stddev.numpy()
+    assert np.allclose(std, std[0])  # one log-std vector for all states
+    assert model.policy.log_std.shape == (1,)
+
+
+def test_policy_rejects_plain_observations():
+    with pytest.raises(ValueError, match="SourceActions"):
+        PPO(MultipolarPolicy, "CartPole-v1")
+
+
+def test_critic_does_not_see_source_actions(rng):
+    bank = SourceBank([random_actor(rng) for _ in range(2)])
+    env = cartpole_env(bank)
+    model = PPO(MultipolarPolicy, env, seed=0, policy_kwargs=dict(net_arch=[8]))
+    obs = env.reset()
+    t = obs_tensor(model, obs)
+    flipped = {"obs": t["obs"], "sources": th.tensor([[1.0, 0.0], [1.0, 0.0]]).expand_as(t["sources"])}
+    with th.no_grad():
+        assert th.equal(model.policy.predict_values(t), model.policy.predict_values(flipped))
+        assert not th.equal(model.policy.get_distribution(t).distribution.logits,
+                            model.policy.get_distribution(flipped).distribution.logits)

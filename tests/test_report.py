@@ -1,0 +1,87 @@
+"""The paper's metric and the pivotal bootstrap CI on synthetic data."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from multipolar_cli.errors import UserError
+from multipolar_cli.report import Run, bootstrap_ci, load_runs, run_score, summarize, to_csv, to_json, to_markdown
+
+
+def test_run_score_includes_the_episode_ending_exactly_at_the_cutoff():
+    t = np.array([100, 200, 300, 400])
+    r = np.array([1.0, 2.0, 3.0, 10.0])
+    assert run_score(t, r, 300) == pytest.approx(2.0)  # (1 + 2 + 3) / 3: the 300 episode counts
+    assert run_score(t, r, 299) == pytest.approx(1.5)
+    assert math.isnan(run_score(t, r, 99))
+
+
+def test_bootstrap_is_scipys_pivotal_interval(rng):
+    x = rng.normal(50, 10, size=30)
+    m, lo, hi = bootstrap_ci(x, n_resamples=10_000, seed=3)
+    ref = stats.bootstrap((x,), np.mean, n_resamples=10_000, method="basic", confidence_level=0.95,
+                          rng=np.random.default_rng(3))
+    assert m == pytest.approx(x.mean())
+    assert (lo, hi) == pytest.approx((ref.confidence_interval.low, ref.confidence_interval.high))
+    # pivotal: [2m - q(0.975), 2m - q(0.025)] of the bootstrap distribution of the mean
+    q_lo, q_hi = np.percentile(ref.bootstrap_distribution, [2.5, 97.5])
+    assert lo == pytest.approx(2 * m - q_hi, rel=1e-3)
+    assert hi == pytest.approx(2 * m - q_lo, rel=1e-3)
+    # not the percentile interval (differs for skewed data)
+    y = rng.exponential(10, size=25)
+    _, plo, phi = bootstrap_ci(y, seed=1)
+    pct = stats.bootstrap((y,), np.mean, n_resamples=10_000, method="percentile", rng=np.random.default_rng(1))
+    assert plo != pytest.approx(pct.confidence_interval.low, rel=1e-4)
+
+
+def test_bootstrap_is_reproducible_and_covers_the_mean(rng):
+    x = rng.normal(size=40)
+    assert bootstrap_ci(x, seed=5) == bootstrap_ci(x, seed=5)
+    m, lo, hi = bootstrap_ci(x)
+    assert lo < m < hi
+
+
+def test_degenerate_groups():
+    m, lo, hi = bootstrap_ci([3.0])
+    assert m == 3.0 and math.isnan(lo) and math.isnan(hi)
+    assert bootstrap_ci([2.0, 2.0, 2.0]) == (2.0, 2.0, 2.0)
+
+
+def synthetic_runs(rng, n=12):
+    runs = []
+    for i in range(n):
+        for method, k, shift in (("mlp", 0, 0.0), ("multipolar", 4, 20.0)):
+            t = np.sort(rng.integers(1, 100_000, size=200))
+            r = rng.normal(100 + shift + t / 1000, 5)
+            runs.append(Run(f"{method}-{i}", "cartpole", method, k, i, i, t.astype(float), r))
+    return runs
+
+
+def test_summarize_groups_by_env_method_k(rng):
+    runs = synthetic_runs(rng)
+    rows = summarize(runs, [50_000, 100_000])
+    assert [(r["method"], r["K"], r["at"]) for r in rows] == [
+        ("mlp", 0, 50_000), ("mlp", 0, 100_000), ("multipolar", 4, 50_000), ("multipolar", 4, 100_000)]
+    mlp50 = [run_score(r.timesteps, r.returns, 50_000) for r in runs if r.method == "mlp"]
+    assert rows[0]["mean"] == pytest.approx(np.mean(mlp50))
+    assert rows[0]["n_runs"] == 12
+    assert rows[2]["mean"] > rows[0]["mean"]
+    data = json.loads(to_json(rows))
+    assert set(data[0]) == {"env", "method", "K", "at", "mean", "lo", "hi", "n_runs"}
+    assert to_csv(rows).splitlines()[0] == "env,method,K,at,mean,lo,hi,n_runs"
+    md = to_markdown(rows)
+    assert "multipolar (K=4)" in md and "| 50,000 | 100,000 |" in md
+
+
+def test_load_runs_errors(tmp_path):
+    with pytest.raises(UserError, match="does not exist"):
+        load_runs(tmp_path / "nope")
+    (tmp_path / "x.partial").mkdir()
+    (tmp_path / "x.partial" / "config.json").write_text("{}")
+    with pytest.raises(UserError, match="no finished runs"):
+        load_runs(tmp_path)

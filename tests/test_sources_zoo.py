@@ -1,0 +1,251 @@
+"""Zoo round trip, per-source normalisation, batched bank, and files that must be refused."""
+
+from __future__ import annotations
+
+import json
+import struct
+
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from multipolar_cli.config import resolve
+from multipolar_cli.envs import get_family
+from multipolar_cli.errors import UserError
+from multipolar_cli.sources import SourceActions, SourceActor, SourceBank
+from multipolar_cli.training import build_model, deterministic_actor, find_vecnormalize, make_venv
+from multipolar_cli.zoo import Zoo, content_hash, load_source, save_source
+
+
+def random_actor(rng, obs_dim=4, d=2, hidden=(8, 8), output="argmax", norm=True, act="tanh"):
+    sizes = [obs_dim, *hidden, d]
+    w = [rng.normal(size=(sizes[i + 1], sizes[i])).astype(np.float32) for i in range(len(sizes) - 1)]
+    b = [rng.normal(size=(sizes[i + 1],)).astype(np.float32) for i in range(len(sizes) - 1)]
+    kw = {}
+    if output != "argmax":
+        kw = {"action_low": -np.ones(d, np.float32), "action_high": np.ones(d, np.float32)}
+    if norm:
+        kw.update(obs_mean=rng.normal(size=obs_dim) * 3, obs_var=rng.uniform(0.1, 5, size=obs_dim))
+    return SourceActor(w, b, act, output, **kw)
+
+
+def numpy_reference(actor: SourceActor, obs: np.ndarray) -> np.ndarray:
+    """Straightforward per-source evaluation, written independently of the bank."""
+    x = obs.astype(np.float64)
+    if actor.obs_mean is not None:
+        x = np.clip((x - actor.obs_mean) / np.sqrt(actor.obs_var + actor.obs_epsilon), -actor.obs_clip, actor.obs_clip)
+    h = x.astype(np.float32)
+    f = np.tanh if actor.activation == "tanh" else (lambda z: np.maximum(z, 0))
+    for l, (w, b) in enumerate(zip(actor.weights, actor.biases)):
+        h = h @ w.T + b
+        if l < len(actor.weights) - 1:
+            h = f(h)
+    if actor.output == "argmax":
+        return np.eye(actor.action_dim, dtype=np.float32)[h.argmax(1)]
+    if actor.output == "clip":
+        return np.clip(h, actor.action_low, actor.action_high)
+    return actor.action_low + 0.5 * (np.tanh(h) + 1) * (actor.action_high - actor.action_low)
+
+
+@pytest.mark.parametrize("output", ["argmax", "clip", "tanh"])
+def test_bank_matches_each_source_alone_with_its_own_statistics(rng, output):
+    # mixed architectures and activations: several stacked groups, order preserved
+    actors = [random_actor(rng, output=output, hidden=(8, 8)) for _ in range(3)]
+    actors += [random_actor(rng, output=output, hidden=(16,), act="relu"), random_actor(rng, output=output, norm=False)]
+    bank = SourceBank(actors)
+    obs = rng.normal(size=(64, 4)) * 4
+    a = bank(obs)
+    assert a.shape == (64, 5, 2) and a.dtype == np.float32
+    for k, actor in enumerate(actors):
+        np.testing.assert_allclose(a[:, k], numpy_reference(actor, obs), atol=1e-5)
+
+
+def test_each_source_uses_its_own_normalisation(rng):
+    s1 = random_actor(rng)
+    s2 = SourceActor(s1.weights, s1.biases, s1.activation, s1.output, obs_mean=s1.obs_mean + 5.0, obs_var=s1.obs_var * 9)
+    obs = rng.normal(size=(256, 4)) * 3
+    a = SourceBank([s1, s2])(obs)
+    # same weights, different statistics -> different actions, each equal to its own reference
+    assert not np.array_equal(a[:, 0], a[:, 1])
+    np.testing.assert_array_equal(a[:, 0], numpy_reference(s1, obs))
+    np.testing.assert_array_equal(a[:, 1], numpy_reference(s2, obs))
+
+
+def trained(family_name, steps=2048, **overrides):
+    family = get_family(family_name)
+    cfg = resolve(family, overrides, steps)
+    params = {p.name: (p.low + p.high) / 2 for p in family.params}
+    venv = make_venv(family, params, cfg, seed=0)
+    model = build_model(cfg, venv, seed=0)
+    model.learn(steps)
+    return family, cfg, params, model
+
+
+def meta_for(family, params, cfg, entry_id="t-src", **kw):
+    from multipolar_cli.training import env_spaces
+
+    obs_spec, act_spec = env_spaces(family, params)
+    return {"id": entry_id, "family": family.name, "env_id": family.env_id,
+            "instance": {"id": 0, "params": params, "key": "k"}, "algorithm": "ppo",
+            "hyperparameters": cfg.model_dump(mode="json"), "seed": 0, "timesteps": cfg.timesteps,
+            "final_return": 1.0, "n_train_episodes": 1, "observation_space": obs_spec.model_dump(),
+            "action_space": act_spec.model_dump(), **kw}
+
+
+@pytest.mark.parametrize("family_name,overrides", [
+    ("cartpole", {}),
+    ("acrobot", {"n_envs": 4, "n_steps": 128, "batch_size": 128}),  # VecNormalize obs statistics
+])
+def test_zoo_round_trip_gives_the_trained_deterministic_actions(tmp_path, rng, family_name, overrides):
+    family, cfg, params, model = trained(family_name, **overrides)
+    actor = deterministic_actor(model, cfg)
+    path = save_source(tmp_path, actor, meta_for(family, params, cfg))
+    entry = load_source(path)
+    assert entry.meta.obs_norm.enabled == cfg.normalize_obs
+    raw = rng.normal(size=(3000, actor.obs_dim)) * 2
+    norm = find_vecnormalize(model.get_env())
+    x = norm.normalize_obs(raw) if norm is not None else raw
+    expected = model.predict(x.astype(np.float32), deterministic=True)[0]
+    got = SourceBank([entry.actor])(raw)[:, 0].argmax(1)
+    np.testing.assert_array_equal(got, expected)
+    # and the same holds inside a bank of several sources
+    got4 = SourceBank([entry.actor, random_actor(rng, obs_dim=actor.obs_dim, d=actor.action_dim)] * 2)(raw)
+    np.testing.assert_array_equal(got4[:, 2].argmax(1), expected)
+
+
+def test_zoo_file_is_plain_safetensors(tmp_path, rng):
+    family = get_family("cartpole")
+    cfg = resolve(family, {}, 1000)
+    params = {p.name: p.low for p in family.params}
+    path = save_source(tmp_path, random_actor(rng), meta_for(family, params, cfg))
+    raw = path.read_bytes()
+    (n,) = struct.unpack("<Q", raw[:8])
+    header = json.loads(raw[8 : 8 + n])  # a JSON header, then raw little-endian arrays
+    assert set(header) - {"__metadata__"} == {"layers.0.weight", "layers.0.bias", "layers.1.weight",
+                                              "layers.1.bias", "layers.2.weight", "layers.2.bias",
+                                              "obs_norm.mean", "obs_norm.var"}
+    meta = json.loads(header["__metadata__"]["multipolar"])
+    assert meta["content_hash"].startswith("sha256:") and meta["tool_version"] and meta["created"]
+    assert b"\x80\x04" not in raw[8 : 8 + n]  # no pickle protocol marker in the header
+    assert not list(tmp_path.glob(".*tmp"))  # atomic write left nothing behind
+
+
+def _valid_entry(tmp_path, rng, entry_id="t-src"):
+    family = get_family("cartpole")
+    cfg = resolve(family, {}, 1000)
+    params = {p.name: p.low for p in family.params}
+    return save_source(tmp_path, random_actor(rng), meta_for(family, params, cfg, entry_id=entry_id))
+
+
+def test_truncated_file_is_refused(tmp_path, rng):
+    path = _valid_entry(tmp_path, rng)
+    path.write_bytes(path.read_bytes()[:-17])
+    with pytest.raises(UserError, match="not a readable safetensors file"):
+        load_source(path)
+
+
+def test_garbage_file_is_refused(tmp_path):
+    path = tmp_path / "junk.safetensors"
+    path.write_bytes(b"\x80\x04\x95 this is a pickle, not a zoo entry")
+    with pytest.raises(UserError, match="not a readable safetensors file"):
+        load_source(path)
+
+
+def rewrite(path, mutate_meta=None, mutate_tensors=None, keep_hash=True):
+    from safetensors import safe_open
+    from safetensors.numpy import save_file
+
+    with safe_open(str(path), "np") as f:
+        meta = json.loads(f.metadata()["multipolar"])
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    if mutate_meta:
+        mutate_meta(meta)
+    if mutate_tensors:
+        mutate_tensors(tensors)
+    if not keep_hash:
+        meta["content_hash"] = content_hash(tensors)
+    save_file(tensors, str(path), metadata={"multipolar": json.dumps(meta)})
+
+
+def test_metadata_failing_validation_is_refused(tmp_path, rng):
+    path = _valid_entry(tmp_path, rng)
+    rewrite(path, mutate_meta=lambda m: m.update(algorithm="dqn"))
+    with pytest.raises(UserError, match="metadata fails validation"):
+        load_source(path)
+    rewrite(path, mutate_meta=lambda m: m.update(algorithm="ppo", surprise=1))
+    with pytest.raises(UserError, match="metadata fails validation"):
+        load_source(path)
+
+
+def test_tampered_weights_fail_the_content_hash(tmp_path, rng):
+    path = _valid_entry(tmp_path, rng)
+    rewrite(path, mutate_tensors=lambda t: t["layers.0.bias"].__setitem__(0, 42.0))
+    with pytest.raises(UserError, match="hash mismatch"):
+        load_source(path)
+
+
+def test_tensors_must_match_the_declared_architecture(tmp_path, rng):
+    path = _valid_entry(tmp_path, rng)
+    rewrite(path, mutate_tensors=lambda t: t.update({"layers.0.weight": t["layers.0.weight"][:, :3].copy()}),
+            keep_hash=False)
+    with pytest.raises(UserError, match="zoo entry t-src"):
+        load_source(path)
+
+
+def test_zoo_lookup(tmp_path, rng):
+    _valid_entry(tmp_path, rng, "a-1")
+    _valid_entry(tmp_path, rng, "b-2")
+    zoo = Zoo(tmp_path)
+    assert zoo.ids() == ["a-1", "b-2"]
+    assert [m.id for m in zoo.list("cartpole")] == ["a-1", "b-2"] and zoo.list("acrobot") == []
+    with pytest.raises(UserError, match="not found"):
+        zoo.load("nope")
+    with pytest.raises(UserError, match="invalid zoo id"):
+        zoo.load("../etc/passwd")
+    with pytest.raises(UserError, match="already exists"):
+        _valid_entry(tmp_path, rng, "a-1")
+
+
+def test_source_actions_are_computed_once_per_env_step_not_per_epoch(rng):
+    """The rollout keeps A_t: PPO's epochs never query the sources again."""
+    family = get_family("cartpole")
+    params = {p.name: (p.low + p.high) / 2 for p in family.params}
+
+    class CountingBank(SourceBank):
+        rows = 0
+
+        def __call__(self, obs):
+            CountingBank.rows += np.asarray(obs).reshape(-1, 4).shape[0]
+            return super().__call__(obs)
+
+    from multipolar_cli.callbacks import EpisodeLog
+
+    bank = CountingBank([random_actor(rng) for _ in range(4)])
+    venv = make_vec_env(lambda: family.make(params), n_envs=4, seed=0, vec_env_cls=DummyVecEnv)
+    cfg = resolve(family, {"n_envs": 4, "n_steps": 32, "batch_size": 64, "n_epochs": 10}, 256)
+    model = build_model(cfg, SourceActions(venv, bank), seed=0, method="multipolar")
+    episodes = EpisodeLog()
+    model.learn(256, callback=episodes)
+    # exactly: the reset (4 rows), 64 vec steps x 4 envs, one row per terminal observation;
+    # 2 rollouts x 10 epochs of updates add nothing
+    assert CountingBank.rows == 4 + 256 + len(episodes.rows)
+
+
+def test_source_actions_wrapper_augments_terminal_observations(rng):
+    family = get_family("cartpole")
+    params = {p.name: p.low for p in family.params}
+    bank = SourceBank([random_actor(rng) for _ in range(3)])
+    venv = SourceActions(make_vec_env(lambda: family.make(params), n_envs=2, seed=0, vec_env_cls=DummyVecEnv), bank)
+    obs = venv.reset()
+    assert obs["obs"].shape == (2, 4) and obs["sources"].shape == (2, 3, 2)
+    np.testing.assert_array_equal(obs["sources"], bank(obs["obs"]))
+    for _ in range(500):
+        obs, _, dones, infos = venv.step(np.zeros(2, dtype=int))
+        if dones.any():
+            i = int(np.flatnonzero(dones)[0])
+            term = infos[i]["terminal_observation"]
+            np.testing.assert_array_equal(term["sources"], bank(term["obs"][None])[0])
+            return
+    pytest.fail("no episode ended")
