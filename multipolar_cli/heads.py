@@ -10,6 +10,8 @@ import numpy as np
 import torch as th
 from torch import nn
 
+TANH_EPS = 1e-6  # as SB3's TanhBijector: keeps atanh finite at the action bounds
+
 
 class TransferHead(nn.Module):
     """Base: splits the actor latent into h (the policy MLP's features) and A_t (N, K, D)."""
@@ -34,11 +36,17 @@ class MultipolarHead(TransferHead):
     `aux`, orthogonally initialised with gain 0.01 so an untrained target acts as the mean of its
     sources. Ablations: `adaptive_agg=False` keeps theta_agg at ones; `state_aux=False` replaces
     F_aux by a trainable state-independent vector (initialised to zeros).
+
+    `pre_tanh=True` (SAC, whose actions are tanh(F) with A_t rescaled to [-1, 1]) aggregates in
+    action space and moves only the aggregate into pre-squash space:
+        F(s_t) = atanh(clip(F_agg(s_t), -1 + eps, 1 - eps)) + F_aux(s_t)
+    so tanh(F) = F_agg exactly while F_aux = 0: an untrained target acts as the mean of its sources.
     """
 
     def __init__(self, hidden_dim: int, n_sources: int, action_dim: int,
-                 adaptive_agg: bool = True, state_aux: bool = True):
+                 adaptive_agg: bool = True, state_aux: bool = True, pre_tanh: bool = False):
         super().__init__(hidden_dim, n_sources, action_dim)
+        self.pre_tanh = pre_tanh
         ones = th.ones(n_sources, action_dim)
         if adaptive_agg:
             self.theta_agg = nn.Parameter(ones)
@@ -60,7 +68,10 @@ class MultipolarHead(TransferHead):
 
     def forward(self, latent: th.Tensor) -> th.Tensor:
         h, a = self.split(latent)
-        return self.aggregate(a) + self.residual(h)  # Eq. 3
+        f_agg = self.aggregate(a)
+        if self.pre_tanh:
+            f_agg = th.atanh(f_agg.clamp(-1.0 + TANH_EPS, 1.0 - TANH_EPS))
+        return f_agg + self.residual(h)  # Eq. 3
 
 
 # method name -> (head class, its options). "rpl" is MULTIPOLAR with K = 1 (paper section 4.1).

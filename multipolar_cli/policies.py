@@ -18,8 +18,10 @@ from typing import Any
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.policies import ActorCriticPolicy
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, MlpExtractor
+from stable_baselines3.common.policies import ActorCriticPolicy, ContinuousCritic
+from stable_baselines3.common.preprocessing import get_action_dim
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, MlpExtractor, create_mlp
+from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN, Actor, SACPolicy
 from torch import nn
 
 from multipolar_cli.heads import METHODS
@@ -35,6 +37,27 @@ class SourceObsExtractor(BaseFeaturesExtractor):
 
     def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
         return th.cat([observations["obs"].flatten(1), observations["sources"].flatten(1)], dim=1)
+
+
+class ObsOnlyExtractor(BaseFeaturesExtractor):
+    """{"obs": s_t, "sources": A_t} -> s_t (for critics, which never see the sources)."""
+
+    def __init__(self, observation_space: spaces.Dict):
+        super().__init__(observation_space, features_dim=int(np.prod(observation_space["obs"].shape)))
+
+    def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
+        return observations["obs"].flatten(1)
+
+
+def _check_obs_space(observation_space: spaces.Space) -> None:
+    if not isinstance(observation_space, spaces.Dict) or set(observation_space.spaces) != {"obs", "sources"}:
+        raise ValueError("MULTIPOLAR policies need observations {'obs', 'sources'}: wrap the env in SourceActions")
+
+
+def _head(method: str) -> tuple[type, dict]:
+    if method not in METHODS:
+        raise ValueError(f"unknown transfer method {method!r} (known: {', '.join(METHODS)})")
+    return METHODS[method]
 
 
 class SourcePassthroughMlp(nn.Module):
@@ -68,12 +91,9 @@ class MultipolarPolicy(ActorCriticPolicy):
 
     def __init__(self, observation_space: spaces.Dict, action_space: spaces.Space, lr_schedule,
                  method: str = "multipolar", **kwargs: Any):
-        if method not in METHODS:
-            raise ValueError(f"unknown transfer method {method!r} (known: {', '.join(METHODS)})")
-        if not isinstance(observation_space, spaces.Dict) or set(observation_space.spaces) != {"obs", "sources"}:
-            raise ValueError("MultipolarPolicy needs observations {'obs', 'sources'}: wrap the env in SourceActions")
+        _check_obs_space(observation_space)
         self.method = method
-        self.head_class, self.head_options = METHODS[method]
+        self.head_class, self.head_options = _head(method)
         kwargs.setdefault("features_extractor_class", SourceObsExtractor)
         super().__init__(observation_space, action_space, lr_schedule, **kwargs)
 
@@ -98,6 +118,82 @@ class MultipolarPolicy(ActorCriticPolicy):
         # (theta_agg = 1, F_aux's last layer with gain 0.01) must survive, so it comes after.
         self.action_net = self.head_class(self.mlp_extractor.hidden_dim_pi, k, d, **self.head_options)
         self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data["method"] = self.method
+        return data
+
+
+class MultipolarActor(Actor):
+    """SAC actor whose mean (before tanh squashing) is a transfer head over the sources.
+
+    Source actions are rescaled from the env's bounds to [-1, 1], SAC's squashed action space; the
+    head runs with `pre_tanh=True`. The log-std stays SAC's state-dependent linear layer on F_aux's
+    hidden features.
+    """
+
+    def __init__(self, observation_space: spaces.Dict, action_space: spaces.Box, net_arch: list[int],
+                 features_extractor: nn.Module, features_dim: int, activation_fn: type[nn.Module] = nn.ReLU,
+                 method: str = "multipolar", **kwargs: Any):
+        super().__init__(observation_space, action_space, net_arch, features_extractor, features_dim,
+                         activation_fn, **kwargs)
+        if self.use_sde:
+            raise ValueError("MULTIPOLAR's SAC actor does not support gSDE")
+        self.method = method
+        head_class, options = _head(method)
+        obs_dim = features_extractor.obs_dim
+        if not options.get("state_aux", True):
+            net_arch = []  # F_aux is a state-independent vector: no hidden layers to train
+        self.latent_pi = nn.Sequential(*create_mlp(obs_dim, -1, net_arch, activation_fn))
+        hidden = net_arch[-1] if net_arch else obs_dim
+        k, d = observation_space["sources"].shape
+        if d != get_action_dim(action_space):
+            raise ValueError(f"sources give {d} actions, the env takes {get_action_dim(action_space)}")
+        self.mu = head_class(hidden, k, d, pre_tanh=True, **options)
+        self.log_std = nn.Linear(hidden, d)
+        self.register_buffer("action_low", th.as_tensor(action_space.low, dtype=th.float32))
+        self.register_buffer("action_high", th.as_tensor(action_space.high, dtype=th.float32))
+        self.obs_dim = obs_dim
+
+    def get_action_dist_params(self, obs):
+        features = self.extract_features(obs, self.features_extractor)
+        s, a = features[:, : self.obs_dim], features[:, self.obs_dim :]
+        k, d = self.mu.n_sources, self.mu.action_dim
+        a = 2.0 * (a.view(-1, k, d) - self.action_low) / (self.action_high - self.action_low) - 1.0
+        h = self.latent_pi(s)
+        mean = self.mu(th.cat([h, a.flatten(1)], dim=1))
+        log_std = th.clamp(self.log_std(h), LOG_STD_MIN, LOG_STD_MAX)
+        return mean, log_std, {}
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data["method"] = self.method
+        return data
+
+
+class MultipolarSACPolicy(SACPolicy):
+    """SACPolicy with a `MultipolarActor`; the critics see s_t only.
+
+    :param method: as for MultipolarPolicy.
+    """
+
+    def __init__(self, observation_space: spaces.Dict, action_space: spaces.Box, lr_schedule,
+                 method: str = "multipolar", **kwargs: Any):
+        _check_obs_space(observation_space)
+        _head(method)
+        self.method = method
+        kwargs.setdefault("features_extractor_class", SourceObsExtractor)
+        super().__init__(observation_space, action_space, lr_schedule, **kwargs)
+
+    def make_actor(self, features_extractor: BaseFeaturesExtractor | None = None) -> MultipolarActor:
+        actor_kwargs = self._update_features_extractor(self.actor_kwargs, features_extractor)
+        return MultipolarActor(method=self.method, **actor_kwargs).to(self.device)
+
+    def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> ContinuousCritic:
+        extractor = ObsOnlyExtractor(self.observation_space)
+        critic_kwargs = self._update_features_extractor(self.critic_kwargs, extractor)
+        return ContinuousCritic(**critic_kwargs).to(self.device)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()

@@ -17,7 +17,7 @@ import numpy as np
 import stable_baselines3
 import torch as th
 from safetensors.numpy import save_file
-from stable_baselines3 import PPO
+from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
@@ -31,7 +31,7 @@ from multipolar_cli.errors import UserError
 from multipolar_cli.fileio import atomic_write, atomic_write_json, atomic_write_text
 from multipolar_cli.heads import METHODS, theta_agg
 from multipolar_cli.instances import Instance, same_dynamics
-from multipolar_cli.policies import MultipolarPolicy
+from multipolar_cli.policies import MultipolarPolicy, MultipolarSACPolicy
 from multipolar_cli.sources import SourceActions, SourceActor, SourceBank
 from multipolar_cli.zoo import SpaceSpec, Zoo, ZooEntry, save_source
 
@@ -52,15 +52,19 @@ def make_venv(family: EnvFamily, params: dict[str, float], cfg: TrainConfig, see
 
 
 def build_model(cfg: TrainConfig, venv: VecEnv, seed: int, method: str = "mlp") -> BaseAlgorithm:
+    """PPO or SAC per the config; `mlp` is SB3's MlpPolicy, the others a MULTIPOLAR policy."""
     policy_kwargs: dict[str, Any] = {"net_arch": list(cfg.net_arch), "activation_fn": ACTIVATIONS[cfg.activation]}
-    if method == "mlp":
-        policy: Any = "MlpPolicy"
-    else:
-        policy = MultipolarPolicy
+    algo, transfer_policy = (PPO, MultipolarPolicy) if cfg.algorithm == "ppo" else (SAC, MultipolarSACPolicy)
+    policy: Any = "MlpPolicy"
+    if method != "mlp":
+        policy = transfer_policy
         policy_kwargs["method"] = method
-    if cfg.algorithm == "ppo":
-        return PPO(policy, venv, seed=seed, policy_kwargs=policy_kwargs, device="cpu", verbose=0, **cfg.sb3_kwargs())
-    raise UserError(f"algorithm {cfg.algorithm} is not available for training")
+    return algo(policy, venv, seed=seed, policy_kwargs=policy_kwargs, device="cpu", verbose=0, **cfg.sb3_kwargs())
+
+
+def transfer_head(model: BaseAlgorithm) -> nn.Module:
+    """The MULTIPOLAR/A2T head: PPO's action net, or the SAC actor's mean."""
+    return model.policy.actor.mu if isinstance(model, SAC) else model.policy.action_net
 
 
 def find_vecnormalize(venv: VecEnv) -> VecNormalize | None:
@@ -76,8 +80,12 @@ def deterministic_actor(model: BaseAlgorithm, cfg: TrainConfig) -> SourceActor:
     """The trained policy's deterministic action path as plain data (what a zoo file stores)."""
     policy = model.policy
     space = model.action_space
-    linears = [m for m in policy.mlp_extractor.policy_net if isinstance(m, nn.Linear)] + [policy.action_net]
-    out = "argmax" if space.__class__.__name__ == "Discrete" else "clip"
+    if isinstance(model, SAC):  # tanh(mu(latent_pi(s))), rescaled to the action bounds
+        linears = [m for m in policy.actor.latent_pi if isinstance(m, nn.Linear)] + [policy.actor.mu]
+        out = "tanh"
+    else:  # PPO: argmax of the logits, or the Gaussian mean clipped to the bounds
+        linears = [m for m in policy.mlp_extractor.policy_net if isinstance(m, nn.Linear)] + [policy.action_net]
+        out = "argmax" if space.__class__.__name__ == "Discrete" else "clip"
     norm = find_vecnormalize(model.get_env())
     rms = norm.obs_rms if norm is not None and norm.norm_obs else None
     return SourceActor(
@@ -200,8 +208,6 @@ def check_sources(family: EnvFamily, target: Instance, entries: Sequence[ZooEntr
         return
     if not entries:
         raise UserError(f"method {method} needs at least one source (--sources a,b,c)")
-    if method == "rpl" and len(entries) != 1:
-        raise UserError(f"rpl is MULTIPOLAR with K=1: give exactly one source, got {len(entries)}")
     obs_spec, act_spec = env_spaces(family, target.params)
     ids = [e.meta.id for e in entries]
     if len(set(ids)) != len(ids):
@@ -219,6 +225,13 @@ def check_sources(family: EnvFamily, target: Instance, entries: Sequence[ZooEntr
                             f"(pass --allow-own-source to use it anyway)")
 
 
+def sources_for(method: str, entries: Sequence[ZooEntry]) -> list[ZooEntry]:
+    """The sources a method uses: none for `mlp`, the first one for `rpl` (MULTIPOLAR, K=1), all otherwise."""
+    if method == "mlp":
+        return []
+    return list(entries[:1]) if method == "rpl" else list(entries)
+
+
 def run_name(family: str, method: str, k: int, instance_id: int, seed: int, fingerprint: dict) -> str:
     digest = hashlib.sha256(json.dumps(fingerprint, sort_keys=True).encode()).hexdigest()[:8]
     return f"{family}-{method}-k{k}-i{instance_id}-s{seed}-{digest}"
@@ -227,7 +240,7 @@ def run_name(family: str, method: str, k: int, instance_id: int, seed: int, fing
 def make_transfer_job(family: EnvFamily, target: Instance, method: str, seed: int, cfg: TrainConfig,
                       entries: Sequence[ZooEntry], zoo: Zoo, runs: str | Path,
                       instances_file: str | None = None) -> TransferJob:
-    used = [] if method == "mlp" else list(entries)
+    used = sources_for(method, entries)
     ids = [e.meta.id for e in used]
     hashes = [e.meta.content_hash for e in used]
     config = cfg.model_dump(mode="json")
@@ -279,8 +292,8 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
         model = build_model(cfg, venv, job.seed, job.method)
         extra = []
         snaps = None
-        if job.method != "mlp" and theta_agg(model.policy.action_net) is not None:
-            snaps = Snapshots(lambda: theta_agg(model.policy.action_net), cfg.timesteps // job.snapshots)
+        if job.method != "mlp" and theta_agg(transfer_head(model)) is not None:
+            snaps = Snapshots(lambda: theta_agg(transfer_head(model)), cfg.timesteps // job.snapshots)
             extra.append(snaps)
         episodes = _learn(model, cfg.timesteps, report, extra)
         atomic_write_text(work / "episodes.csv", episodes.csv())

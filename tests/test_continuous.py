@@ -1,0 +1,141 @@
+"""Continuous actions: SAC's pre-tanh MULTIPOLAR head, the zero-residual property, continuous zoo round trips."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3 import PPO, SAC
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+from multipolar_cli.config import resolve
+from multipolar_cli.envs import get_family
+from multipolar_cli.heads import TANH_EPS, MultipolarHead
+from multipolar_cli.policies import MultipolarSACPolicy
+from multipolar_cli.sources import SourceActions, SourceBank
+from multipolar_cli.training import build_model, deterministic_actor, make_venv
+from multipolar_cli.zoo import load_source, save_source
+from tests.test_sources_zoo import meta_for, random_actor
+
+
+def test_pre_tanh_head_by_hand():
+    head = MultipolarHead(1, 2, 2, pre_tanh=True)
+    with th.no_grad():
+        head.theta_agg.copy_(th.tensor([[1.0, 2.0], [3.0, 1.0]]))
+        head.aux.weight.copy_(th.tensor([[0.5], [0.0]]))
+        head.aux.bias.zero_()
+    a = th.tensor([[[0.2, -0.4], [0.1, 0.6]]])  # already in [-1, 1]
+    x = th.cat([th.tensor([[2.0]]), a.flatten(1)], 1)
+    # F_agg = mean([[0.2, -0.8], [0.3, 0.6]]) = [0.25, -0.1]; F = atanh(F_agg) + [1.0, 0]
+    expected = th.atanh(th.tensor([[0.25, -0.1]])) + th.tensor([[1.0, 0.0]])
+    assert th.allclose(head(x), expected, atol=1e-6)
+    # aggregates beyond the bounds are clipped before atanh, so F stays finite
+    with th.no_grad():
+        head.theta_agg.fill_(50.0)
+    with th.no_grad():
+        out = head(x)
+    assert th.isfinite(out).all()
+    assert float(out[0, 0]) == pytest.approx(float(th.atanh(th.tensor(1 - TANH_EPS))) + 1.0, rel=1e-4)
+
+
+def lander_setup(rng, k=3):
+    family = get_family("lunarlander")
+    params = {p.name: (p.low + p.high) / 2 for p in family.params}
+    actors = [random_actor(rng, obs_dim=8, d=2, output="tanh", norm=False) for _ in range(k)]
+    return family, params, SourceBank(actors)
+
+
+def test_untrained_sac_target_acts_as_the_mean_of_its_sources(rng):
+    family, params, bank = lander_setup(rng)
+    cfg = resolve(family, {"learning_starts": 10}, 100)
+    venv = make_venv(family, params, cfg, seed=0, bank=bank)
+    model = build_model(cfg, venv, seed=0, method="multipolar")
+    with th.no_grad():
+        model.policy.actor.mu.aux.weight.zero_()  # F_aux exactly 0
+    obs = venv.reset()
+    action = model.predict(obs, deterministic=True)[0]
+    np.testing.assert_allclose(action, obs["sources"].mean(axis=1), atol=1e-5)
+
+
+def test_sac_actor_mean_is_atanh_of_rescaled_aggregate_plus_residual(rng):
+    family, params, bank = lander_setup(rng, k=2)
+    cfg = resolve(family, {"learning_starts": 50}, 200)
+    venv = make_venv(family, params, cfg, seed=0, bank=bank)
+    model = build_model(cfg, venv, seed=0, method="multipolar")
+    model.learn(200)
+    actor = model.policy.actor
+    obs = venv.reset()
+    t = model.policy.obs_to_tensor(obs)[0]
+    with th.no_grad():
+        mean, log_std, _ = actor.get_action_dist_params(t)
+        h = actor.latent_pi(t["obs"])
+        f_agg = (actor.mu.theta_agg * t["sources"]).mean(1)  # LunarLander's bounds are [-1, 1]
+        expected = th.atanh(f_agg.clamp(-1 + TANH_EPS, 1 - TANH_EPS)) + actor.mu.aux(h)
+    assert th.allclose(mean, expected, atol=1e-5)
+    assert not th.equal(actor.mu.theta_agg, th.ones(2, 2))  # trained
+    # critics see s_t only
+    q = model.policy.critic
+    flipped = {"obs": t["obs"], "sources": -t["sources"]}
+    act = th.zeros(1, 2)
+    with th.no_grad():
+        assert all(th.equal(a, b) for a, b in zip(q(t, act), q(flipped, act)))
+
+
+def test_sac_replay_keeps_source_actions_of_next_states(rng):
+    family, params, bank = lander_setup(rng)
+    cfg = resolve(family, {"learning_starts": 10}, 120)
+    model = build_model(cfg, make_venv(family, params, cfg, seed=0, bank=bank), seed=0, method="multipolar")
+    model.learn(120)
+    buf = model.replay_buffer
+    n = buf.pos
+    nxt = buf.next_observations
+    np.testing.assert_allclose(nxt["sources"][:n, 0], bank(nxt["obs"][:n, 0]), atol=1e-6)
+
+
+@pytest.mark.parametrize("method", ["rpl", "multipolar-fixed-agg", "multipolar-no-aux-state"])
+def test_sac_variants_train(rng, method):
+    family, params, bank = lander_setup(rng, k=1 if method == "rpl" else 3)
+    cfg = resolve(family, {"learning_starts": 10}, 60)
+    model = build_model(cfg, make_venv(family, params, cfg, seed=0, bank=bank), seed=0, method=method)
+    model.learn(60)
+    head = model.policy.actor.mu
+    assert ("theta_agg" in dict(head.named_parameters())) == (method != "multipolar-fixed-agg")
+    assert head.state_aux == (method != "multipolar-no-aux-state")
+
+
+def test_sac_zoo_round_trip(tmp_path, rng):
+    family = get_family("lunarlander")
+    params = {p.name: (p.low + p.high) / 2 for p in family.params}
+    cfg = resolve(family, {"learning_starts": 50}, 300)
+    model = build_model(cfg, make_venv(family, params, cfg, seed=0), seed=0)
+    model.learn(300)
+    meta = meta_for(family, params, cfg, entry_id="lander")
+    meta["algorithm"] = "sac"
+    entry = load_source(save_source(tmp_path, deterministic_actor(model, cfg), meta))
+    assert entry.meta.architecture.output == "tanh" and entry.meta.architecture.activation == "relu"
+    raw = rng.normal(size=(1000, 8)).astype(np.float32)
+    np.testing.assert_allclose(SourceBank([entry.actor])(raw)[:, 0], model.predict(raw, deterministic=True)[0],
+                               atol=1e-5)
+
+
+def test_continuous_ppo_round_trip_with_own_normalisation(tmp_path, rng):
+    """A normalised continuous PPO source (Pendulum) gives the trained policy's deterministic actions."""
+    from multipolar_cli.zoo import SpaceSpec
+
+    venv = VecNormalize(make_vec_env("Pendulum-v1", n_envs=2, seed=0, vec_env_cls=DummyVecEnv))
+    model = PPO("MlpPolicy", venv, n_steps=128, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
+    model.learn(512)
+    cfg = resolve(get_family("acrobot"), {"net_arch": [16]}, 512)  # a tanh PPO config
+    actor = deterministic_actor(model, cfg)
+    assert actor.output == "clip" and actor.obs_mean is not None
+    meta = {"id": "pend", "family": "acrobot", "env_id": "Pendulum-v1",
+            "instance": {"id": 0, "params": {}, "key": "k"}, "algorithm": "ppo", "hyperparameters": {},
+            "seed": 0, "timesteps": 512, "final_return": None, "n_train_episodes": 0,
+            "observation_space": SpaceSpec.of(venv.observation_space, bounds=False).model_dump(),
+            "action_space": SpaceSpec.of(venv.action_space, bounds=True).model_dump()}
+    entry = load_source(save_source(tmp_path, actor, meta))
+    raw = rng.normal(size=(1000, 3)) * 3
+    expected = model.predict(venv.normalize_obs(raw).astype(np.float32), deterministic=True)[0]
+    np.testing.assert_allclose(SourceBank([entry.actor])(raw)[:, 0], expected, atol=1e-5)
+    assert np.all(np.abs(SourceBank([entry.actor])(raw)) <= 2.0)
