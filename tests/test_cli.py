@@ -76,7 +76,7 @@ def test_transfer_and_report_end_to_end(tiny_zoo, tmp_path):
     assert theta["timesteps"][0] == 0 and len(theta["theta_agg"][0]) == 4 and len(theta["theta_agg"][0][0]) == 2
 
     rpl = run_cli("transfer", "--instances", str(tiny_zoo["cartpole"]), "--target", "4", "--sources",
-                  tiny_zoo["sources"][0], "--method", "rpl,mlp", "--timesteps", "600", "--seed", "1",
+                  srcs, "--method", "rpl,mlp", "--timesteps", "600", "--seed", "1",
                   "--runs", str(runs), "--zoo", str(tiny_zoo["zoo"]), "--set", "n_envs=2", "--set", "batch_size=64")
     assert rpl.returncode == 0, rpl.stderr
 
@@ -84,6 +84,8 @@ def test_transfer_and_report_end_to_end(tiny_zoo, tmp_path):
     rows = json.loads(rep.stdout)
     groups = {(r["method"], r["K"]) for r in rows}
     assert groups == {("mlp", 0), ("rpl", 1), ("multipolar", 4)}
+    rpl_cfg = [json.loads(p.read_text()) for p in runs.glob("cartpole-rpl-*/config.json")][0]
+    assert [s["id"] for s in rpl_cfg["sources"]] == [tiny_zoo["sources"][0]]  # rpl: the first source
     mp = [r for r in rows if r["method"] == "multipolar" and r["at"] == 600][0]
     assert mp["n_runs"] == 4 and mp["lo"] <= mp["mean"] <= mp["hi"]
     md = run_cli("report", str(runs), "--at", "600", "--format", "markdown", check=True).stdout
@@ -157,8 +159,11 @@ def test_own_instance_source_is_refused(transfer_args, tmp_path):
     assert not (tmp_path / "runs").exists()
 
 
-def test_rpl_needs_exactly_one_source(transfer_args):
-    assert_user_error(run_cli(*transfer_args(**{"--method": "rpl"})), "exactly one source")
+def test_transfer_methods_need_sources(transfer_args, tmp_path):
+    args = transfer_args(**{"--method": "rpl"})
+    i = args.index("--sources")
+    assert_user_error(run_cli(*(args[:i] + args[i + 2:])), "--sources is required")
+    assert not (tmp_path / "runs").exists()
 
 
 def _copy_zoo(tiny_zoo, tmp_path) -> Path:
