@@ -1,7 +1,9 @@
-"""Action heads that combine the sources' actions A_t with a learned state-dependent part.
+"""Action heads that combine the sources' actions A_t with learned state-dependent parts.
 
-Every head maps the actor latent [h(s_t), vec(A_t)] to F(s_t) in R^D, which the policy then reads
-as softmax logits (discrete), the Gaussian mean (PPO) or the pre-squash mean (SAC).
+Every head maps the actor latent [h_1(s_t), ..., h_B(s_t), vec(A_t)] (B = `branches` hidden
+feature vectors, each from its own MLP over s_t with the baseline's architecture) to F(s_t) in R^D,
+which the policy then reads as softmax logits (discrete), the Gaussian mean (PPO) or the pre-squash
+mean (SAC, `pre_tanh=True`: A_t is then rescaled to [-1, 1], SAC's squashed action space).
 """
 
 from __future__ import annotations
@@ -13,17 +15,34 @@ from torch import nn
 TANH_EPS = 1e-6  # as SB3's TanhBijector: keeps atanh finite at the action bounds
 
 
-class TransferHead(nn.Module):
-    """Base: splits the actor latent into h (the policy MLP's features) and A_t (N, K, D)."""
+def to_pre_tanh(x: th.Tensor) -> th.Tensor:
+    """An action in [-1, 1] as the pre-squash value whose tanh it is (clipped at the bounds)."""
+    return th.atanh(x.clamp(-1.0 + TANH_EPS, 1.0 - TANH_EPS))
 
-    def __init__(self, hidden_dim: int, n_sources: int, action_dim: int):
+
+def small_linear(n_in: int, n_out: int) -> nn.Linear:
+    """A last layer with orthogonal init, gain 0.01 (SB3's action-net init): outputs start near 0."""
+    layer = nn.Linear(n_in, n_out)
+    nn.init.orthogonal_(layer.weight, gain=0.01)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+class TransferHead(nn.Module):
+    """Base: splits the actor latent into the branches' features and A_t (N, K, D)."""
+
+    branches = 1
+
+    def __init__(self, hidden_dim: int, n_sources: int, action_dim: int, pre_tanh: bool = False):
         super().__init__()
         self.hidden_dim, self.n_sources, self.action_dim = hidden_dim, n_sources, action_dim
+        self.pre_tanh = pre_tanh
 
-    def split(self, latent: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        h = latent[:, : self.hidden_dim]
-        a = latent[:, self.hidden_dim :].reshape(-1, self.n_sources, self.action_dim)
-        return h, a
+    def split(self, latent: th.Tensor) -> tuple[list[th.Tensor], th.Tensor]:
+        n = self.branches * self.hidden_dim
+        hs = list(latent[:, :n].split(self.hidden_dim, dim=1)) if self.hidden_dim else [latent[:, :0]] * self.branches
+        a = latent[:, n:].reshape(-1, self.n_sources, self.action_dim)
+        return hs, a
 
 
 class MultipolarHead(TransferHead):
@@ -37,16 +56,14 @@ class MultipolarHead(TransferHead):
     sources. Ablations: `adaptive_agg=False` keeps theta_agg at ones; `state_aux=False` replaces
     F_aux by a trainable state-independent vector (initialised to zeros).
 
-    `pre_tanh=True` (SAC, whose actions are tanh(F) with A_t rescaled to [-1, 1]) aggregates in
-    action space and moves only the aggregate into pre-squash space:
+    With `pre_tanh=True` (SAC) the aggregate, an action, is moved into pre-squash space:
         F(s_t) = atanh(clip(F_agg(s_t), -1 + eps, 1 - eps)) + F_aux(s_t)
     so tanh(F) = F_agg exactly while F_aux = 0: an untrained target acts as the mean of its sources.
     """
 
-    def __init__(self, hidden_dim: int, n_sources: int, action_dim: int,
-                 adaptive_agg: bool = True, state_aux: bool = True, pre_tanh: bool = False):
-        super().__init__(hidden_dim, n_sources, action_dim)
-        self.pre_tanh = pre_tanh
+    def __init__(self, hidden_dim: int, n_sources: int, action_dim: int, pre_tanh: bool = False,
+                 adaptive_agg: bool = True, state_aux: bool = True):
+        super().__init__(hidden_dim, n_sources, action_dim, pre_tanh)
         ones = th.ones(n_sources, action_dim)
         if adaptive_agg:
             self.theta_agg = nn.Parameter(ones)
@@ -54,9 +71,7 @@ class MultipolarHead(TransferHead):
             self.register_buffer("theta_agg", ones)
         self.state_aux = state_aux
         if state_aux:
-            self.aux = nn.Linear(hidden_dim, action_dim)
-            nn.init.orthogonal_(self.aux.weight, gain=0.01)
-            nn.init.zeros_(self.aux.bias)
+            self.aux = small_linear(hidden_dim, action_dim)
         else:
             self.aux_bias = nn.Parameter(th.zeros(action_dim))
 
@@ -67,11 +82,44 @@ class MultipolarHead(TransferHead):
         return self.aux(h) if self.state_aux else self.aux_bias.expand(h.shape[0], -1)
 
     def forward(self, latent: th.Tensor) -> th.Tensor:
-        h, a = self.split(latent)
+        (h,), a = self.split(latent)
         f_agg = self.aggregate(a)
         if self.pre_tanh:
-            f_agg = th.atanh(f_agg.clamp(-1.0 + TANH_EPS, 1.0 - TANH_EPS))
+            f_agg = to_pre_tanh(f_agg)
         return f_agg + self.residual(h)  # Eq. 3
+
+
+class A2THead(TransferHead):
+    """A2T (Rajendran et al., ICLR 2017) with deterministic sources, as the MULTIPOLAR paper uses it.
+
+        w(s_t)  = softmax(W_att h_att(s_t) + b_att)                  in the simplex over K + 1
+        F(s_t)  = sum_i w_i(s_t) a_i(s_t) + w_{K+1}(s_t) base(s_t)
+
+    Branch 1 is the base network (the MLP baseline: its hidden layers, then `base`); branch 2 the
+    attention network (the same hidden architecture, then `attention` with K + 1 outputs). Both last
+    layers start near zero, so the initial weights are uniform. With `pre_tanh=True` (SAC) the base
+    output is squashed into [-1, 1] like the rescaled source actions, and the combination, an action,
+    is moved into pre-squash space: mean = atanh(clip(F)).
+    """
+
+    branches = 2
+
+    def __init__(self, hidden_dim: int, n_sources: int, action_dim: int, pre_tanh: bool = False):
+        super().__init__(hidden_dim, n_sources, action_dim, pre_tanh)
+        self.base = small_linear(hidden_dim, action_dim)
+        self.attention = small_linear(hidden_dim, n_sources + 1)
+
+    def weights(self, h_att: th.Tensor) -> th.Tensor:
+        return th.softmax(self.attention(h_att), dim=-1)
+
+    def forward(self, latent: th.Tensor) -> th.Tensor:
+        (h_base, h_att), a = self.split(latent)
+        base = self.base(h_base)
+        if self.pre_tanh:
+            base = th.tanh(base)
+        candidates = th.cat([a, base[:, None, :]], dim=1)  # (N, K + 1, D)
+        f = (self.weights(h_att)[..., None] * candidates).sum(dim=1)
+        return to_pre_tanh(f) if self.pre_tanh else f
 
 
 # method name -> (head class, its options). "rpl" is MULTIPOLAR with K = 1 (paper section 4.1).
@@ -80,14 +128,16 @@ METHODS: dict[str, tuple[type[TransferHead], dict]] = {
     "rpl": (MultipolarHead, {}),
     "multipolar-fixed-agg": (MultipolarHead, {"adaptive_agg": False}),
     "multipolar-no-aux-state": (MultipolarHead, {"state_aux": False}),
+    "a2t": (A2THead, {}),
 }
 
 ALL_METHODS = ("mlp", *METHODS)
 
 
-def head_needs_state(method: str) -> bool:
+def policy_branches(method: str) -> int:
+    """How many MLPs over s_t the head reads: 0 when F_aux is state-independent."""
     cls, opts = METHODS[method]
-    return opts.get("state_aux", True)
+    return cls.branches if opts.get("state_aux", True) else 0
 
 
 def theta_agg(head: nn.Module) -> np.ndarray | None:

@@ -20,11 +20,11 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import ActorCriticPolicy, ContinuousCritic
 from stable_baselines3.common.preprocessing import get_action_dim
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, MlpExtractor, create_mlp
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, create_mlp
 from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN, Actor, SACPolicy
 from torch import nn
 
-from multipolar_cli.heads import METHODS
+from multipolar_cli.heads import METHODS, policy_branches
 
 
 class SourceObsExtractor(BaseFeaturesExtractor):
@@ -60,32 +60,53 @@ def _head(method: str) -> tuple[type, dict]:
     return METHODS[method]
 
 
-class SourcePassthroughMlp(nn.Module):
-    """SB3's MlpExtractor on s_t; the actor latent is [h_pi(s_t), vec(A_t)], the critic's h_vf(s_t)."""
+class PolicyBranches(nn.Module):
+    """B MLPs over s_t with the baseline's hidden architecture, their features side by side.
 
-    def __init__(self, obs_dim: int, n_source_values: int, net_arch: Any, activation_fn: type[nn.Module], device: Any):
+    MULTIPOLAR reads one (F_aux's hidden layers), A2T two (base and attention networks), the
+    state-independent ablation none.
+    """
+
+    def __init__(self, obs_dim: int, net_arch: list[int], activation_fn: type[nn.Module], n: int):
         super().__init__()
+        self.nets = nn.ModuleList(nn.Sequential(*create_mlp(obs_dim, -1, list(net_arch), activation_fn))
+                                  for _ in range(n))
+        self.hidden_dim = (net_arch[-1] if net_arch else obs_dim) if n else 0
+
+    def forward(self, s: th.Tensor) -> th.Tensor:
+        return th.cat([net(s) for net in self.nets], dim=1) if self.nets else s[:, :0]
+
+
+class SourcePassthroughMlp(nn.Module):
+    """SB3's mlp_extractor role: actor latent [h_1(s_t), ..., h_B(s_t), vec(A_t)], critic latent h_vf(s_t)."""
+
+    def __init__(self, obs_dim: int, n_source_values: int, net_arch: Any, activation_fn: type[nn.Module],
+                 branches: int, device: Any = "cpu"):
+        super().__init__()
+        pi_arch, vf_arch = (net_arch.get("pi", []), net_arch.get("vf", [])) if isinstance(net_arch, dict) \
+            else (net_arch, net_arch)
         self.obs_dim = obs_dim
-        self.mlp = MlpExtractor(obs_dim, net_arch=net_arch, activation_fn=activation_fn, device=device)
-        self.hidden_dim_pi = self.mlp.latent_dim_pi
-        self.latent_dim_pi = self.hidden_dim_pi + n_source_values
-        self.latent_dim_vf = self.mlp.latent_dim_vf
+        self.policy_net = PolicyBranches(obs_dim, pi_arch, activation_fn, branches).to(device)
+        self.value_net = nn.Sequential(*create_mlp(obs_dim, -1, list(vf_arch), activation_fn)).to(device)
+        self.hidden_dim_pi = self.policy_net.hidden_dim
+        self.latent_dim_pi = branches * self.hidden_dim_pi + n_source_values
+        self.latent_dim_vf = vf_arch[-1] if vf_arch else obs_dim
 
     def forward(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         return self.forward_actor(features), self.forward_critic(features)
 
     def forward_actor(self, features: th.Tensor) -> th.Tensor:
         s, a = features[:, : self.obs_dim], features[:, self.obs_dim :]
-        return th.cat([self.mlp.forward_actor(s), a], dim=1)
+        return th.cat([self.policy_net(s), a], dim=1)
 
     def forward_critic(self, features: th.Tensor) -> th.Tensor:
-        return self.mlp.forward_critic(features[:, : self.obs_dim])
+        return self.value_net(features[:, : self.obs_dim])
 
 
 class MultipolarPolicy(ActorCriticPolicy):
     """Actor-critic policy with a transfer head as its action net.
 
-    :param method: "multipolar" (default), "rpl", "multipolar-fixed-agg" or "multipolar-no-aux-state".
+    :param method: "multipolar" (default), "rpl", "multipolar-fixed-agg", "multipolar-no-aux-state" or "a2t".
     Other arguments are ActorCriticPolicy's; `net_arch` is the MLP baseline's, used for F_aux and the critic.
     """
 
@@ -102,20 +123,15 @@ class MultipolarPolicy(ActorCriticPolicy):
         return int(self.observation_space["sources"].shape[0])
 
     def _build_mlp_extractor(self) -> None:
-        net_arch = self.net_arch
-        if not self.head_options.get("state_aux", True):
-            # F_aux is a state-independent vector: no policy MLP to train.
-            vf = net_arch["vf"] if isinstance(net_arch, dict) else net_arch
-            net_arch = {"pi": [], "vf": list(vf)}
         obs_dim = self.features_extractor.obs_dim
-        n_values = self.features_dim - obs_dim
-        self.mlp_extractor = SourcePassthroughMlp(obs_dim, n_values, net_arch, self.activation_fn, self.device)
+        self.mlp_extractor = SourcePassthroughMlp(obs_dim, self.features_dim - obs_dim, self.net_arch,
+                                                  self.activation_fn, policy_branches(self.method), self.device)
 
     def _build(self, lr_schedule) -> None:
         super()._build(lr_schedule)
         k, d = self.observation_space["sources"].shape
         # The transfer head replaces the plain linear action net SB3 just built; its own init
-        # (theta_agg = 1, F_aux's last layer with gain 0.01) must survive, so it comes after.
+        # (theta_agg = 1, last layers with gain 0.01) must survive, so it comes after.
         self.action_net = self.head_class(self.mlp_extractor.hidden_dim_pi, k, d, **self.head_options)
         self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
 
@@ -143,15 +159,14 @@ class MultipolarActor(Actor):
         self.method = method
         head_class, options = _head(method)
         obs_dim = features_extractor.obs_dim
-        if not options.get("state_aux", True):
-            net_arch = []  # F_aux is a state-independent vector: no hidden layers to train
-        self.latent_pi = nn.Sequential(*create_mlp(obs_dim, -1, net_arch, activation_fn))
-        hidden = net_arch[-1] if net_arch else obs_dim
+        self.latent_pi = PolicyBranches(obs_dim, net_arch, activation_fn, policy_branches(method))
+        hidden = self.latent_pi.hidden_dim
         k, d = observation_space["sources"].shape
         if d != get_action_dim(action_space):
             raise ValueError(f"sources give {d} actions, the env takes {get_action_dim(action_space)}")
         self.mu = head_class(hidden, k, d, pre_tanh=True, **options)
-        self.log_std = nn.Linear(hidden, d)
+        # log-std from the first branch's features (the base / F_aux network), or s_t without one
+        self.log_std = nn.Linear(hidden or obs_dim, d)
         self.register_buffer("action_low", th.as_tensor(action_space.low, dtype=th.float32))
         self.register_buffer("action_high", th.as_tensor(action_space.high, dtype=th.float32))
         self.obs_dim = obs_dim
@@ -163,7 +178,7 @@ class MultipolarActor(Actor):
         a = 2.0 * (a.view(-1, k, d) - self.action_low) / (self.action_high - self.action_low) - 1.0
         h = self.latent_pi(s)
         mean = self.mu(th.cat([h, a.flatten(1)], dim=1))
-        log_std = th.clamp(self.log_std(h), LOG_STD_MIN, LOG_STD_MAX)
+        log_std = th.clamp(self.log_std(h[:, : self.mu.hidden_dim] if self.mu.hidden_dim else s), LOG_STD_MIN, LOG_STD_MAX)
         return mean, log_std, {}
 
     def _get_constructor_parameters(self) -> dict[str, Any]:

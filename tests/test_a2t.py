@@ -1,0 +1,115 @@
+"""A2T with deterministic sources: attention over K sources + a base network, for every action type."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3 import PPO
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from multipolar_cli.config import resolve
+from multipolar_cli.envs import get_family
+from multipolar_cli.heads import A2THead
+from multipolar_cli.policies import MultipolarPolicy
+from multipolar_cli.sources import SourceActions, SourceBank
+from multipolar_cli.training import build_model, make_venv
+from tests.test_sources_zoo import random_actor
+
+
+def latent(rng, n, h, k, d, a=None):
+    hs = th.tensor(rng.normal(size=(n, 2 * h)), dtype=th.float32)
+    a = th.tensor(rng.normal(size=(n, k, d)) if a is None else a, dtype=th.float32)
+    return hs, a, th.cat([hs, a.flatten(1)], 1)
+
+
+def test_attention_weights_are_a_distribution_over_k_plus_one(rng):
+    head = A2THead(8, 5, 3)
+    with th.no_grad():
+        head.attention.weight.normal_()
+    hs, a, x = latent(rng, 32, 8, 5, 3)
+    w = head.weights(hs[:, 8:])
+    assert w.shape == (32, 6)
+    assert th.all(w >= 0)
+    assert th.allclose(w.sum(1), th.ones(32), atol=1e-6)
+    # F is the attention-weighted sum of the K source actions and the base network's output
+    with th.no_grad():
+        base = head.base(hs[:, :8])
+        expected = (w[:, :5, None] * a).sum(1) + w[:, 5:] * base
+        assert th.allclose(head(x), expected, atol=1e-6)
+
+
+def test_initial_attention_is_uniform(rng):
+    head = A2THead(16, 4, 2)
+    hs, _, _ = latent(rng, 10, 16, 4, 2)
+    with th.no_grad():
+        assert th.allclose(head.weights(hs[:, 16:]), th.full((10, 5), 0.2), atol=0.01)
+
+
+def force_attention(head: A2THead, j: int) -> None:
+    with th.no_grad():
+        head.attention.weight.zero_()
+        head.attention.bias.fill_(-50.0)
+        head.attention.bias[j] = 50.0
+
+
+@pytest.mark.parametrize("j", [0, 2])
+def test_forced_attention_reproduces_that_source_continuous(rng, j):
+    head = A2THead(4, 3, 2)
+    force_attention(head, j)
+    _, a, x = latent(rng, 20, 4, 3, 2)
+    with th.no_grad():
+        assert th.allclose(head(x), a[:, j], atol=1e-6)
+    sac = A2THead(4, 3, 2, pre_tanh=True)
+    force_attention(sac, j)
+    a01 = th.tanh(a)  # SAC: actions in [-1, 1]; tanh of the mean gives the source's action back
+    x01 = th.cat([x[:, :8], a01.flatten(1)], 1)
+    with th.no_grad():
+        assert th.allclose(th.tanh(sac(x01)), a01[:, j], atol=1e-5)
+
+
+def test_forced_attention_reproduces_that_source_discrete(rng):
+    bank = SourceBank([random_actor(rng) for _ in range(3)])
+    venv = SourceActions(make_vec_env("CartPole-v1", n_envs=16, seed=0, vec_env_cls=DummyVecEnv), bank)
+    model = PPO(MultipolarPolicy, venv, seed=0, policy_kwargs=dict(net_arch=[32, 32], method="a2t"))
+    force_attention(model.policy.action_net, 1)
+    obs = venv.reset()
+    for _ in range(30):
+        act = model.predict(obs, deterministic=True)[0]
+        np.testing.assert_array_equal(act, obs["sources"][:, 1].argmax(1))
+        obs = venv.step(act)[0]
+
+
+def test_a2t_has_two_networks_of_the_baseline_architecture(rng):
+    bank = SourceBank([random_actor(rng) for _ in range(4)])
+    venv = SourceActions(make_vec_env("CartPole-v1", n_envs=2, seed=0, vec_env_cls=DummyVecEnv), bank)
+    model = PPO(MultipolarPolicy, venv, seed=0, policy_kwargs=dict(net_arch=[64, 64], method="a2t"))
+    nets = model.policy.mlp_extractor.policy_net.nets
+    assert len(nets) == 2
+    for net in nets:
+        assert [m.out_features for m in net if isinstance(m, th.nn.Linear)] == [64, 64]
+    head = model.policy.action_net
+    assert head.base.out_features == 2 and head.attention.out_features == 5
+
+
+@pytest.mark.parametrize("family_name,overrides,steps", [
+    ("cartpole", {"n_envs": 2, "n_steps": 32, "batch_size": 64}, 256),
+    ("lunarlander", {"learning_starts": 20}, 80),
+])
+def test_a2t_trains_end_to_end(rng, family_name, overrides, steps):
+    family = get_family(family_name)
+    params = {p.name: (p.low + p.high) / 2 for p in family.params}
+    env = family.make(params)
+    obs_dim = env.observation_space.shape[0]
+    if family.algorithm == "sac":
+        actors = [random_actor(rng, obs_dim=obs_dim, d=2, output="tanh", norm=False) for _ in range(2)]
+    else:
+        actors = [random_actor(rng, obs_dim=obs_dim, d=env.action_space.n) for _ in range(2)]
+    cfg = resolve(family, overrides, steps)
+    model = build_model(cfg, make_venv(family, params, cfg, seed=0, bank=SourceBank(actors)), seed=0, method="a2t")
+    before = {k: v.clone() for k, v in model.policy.state_dict().items()}
+    model.learn(steps)
+    after = model.policy.state_dict()
+    changed = [k for k in before if "attention" in k and not th.equal(before[k], after[k])]
+    assert changed, "the attention network did not learn"
