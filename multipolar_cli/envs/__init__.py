@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from multipolar_cli.envs import acrobot, cartpole, lunarlander
+from multipolar_cli.envs import acrobot, bullet, cartpole, lunarlander
 from multipolar_cli.envs.base import EnvFamily, Param
 from multipolar_cli.errors import UserError
 
-FAMILIES: dict[str, EnvFamily] = {f.name: f for f in (cartpole.FAMILY, acrobot.FAMILY, lunarlander.FAMILY)}
+FAMILIES: dict[str, EnvFamily] = {f.name: f for f in (cartpole.FAMILY, acrobot.FAMILY, lunarlander.FAMILY,
+                                                    bullet.HOPPER, bullet.ANT, bullet.PENDULUM_SWINGUP)}
 
 
 def get_family(name: str) -> EnvFamily:
