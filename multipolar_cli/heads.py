@@ -1,7 +1,8 @@
 """Action heads that combine the sources' actions A_t with learned state-dependent parts.
 
-Every head maps the actor latent [h_1(s_t), ..., h_B(s_t), vec(A_t)] (B = `branches` hidden
-feature vectors, each from its own MLP over s_t with the baseline's architecture) to F(s_t) in R^D,
+Every head maps the actor latent ((h_1(s_t), ..., h_B(s_t)), A_t) (B = `branches` hidden feature
+vectors, each from its own MLP over s_t with the baseline's architecture; A_t of shape (N, K, D)) to
+F(s_t) in R^D,
 which the policy then reads as softmax logits (discrete), the Gaussian mean (PPO) or the pre-squash
 mean (SAC, `pre_tanh=True`: A_t is then rescaled to [-1, 1], SAC's squashed action space).
 """
@@ -28,21 +29,16 @@ def small_linear(n_in: int, n_out: int) -> nn.Linear:
     return layer
 
 
-class TransferHead(nn.Module):
-    """Base: splits the actor latent into the branches' features and A_t (N, K, D)."""
+Latent = tuple[tuple[th.Tensor, ...], th.Tensor]  # ((h_1, ..., h_B), A_t)
 
-    branches = 1
+
+class TransferHead(nn.Module):
+    branches = 1  # hidden feature vectors of s_t the head reads
 
     def __init__(self, hidden_dim: int, n_sources: int, action_dim: int, pre_tanh: bool = False):
         super().__init__()
         self.hidden_dim, self.n_sources, self.action_dim = hidden_dim, n_sources, action_dim
         self.pre_tanh = pre_tanh
-
-    def split(self, latent: th.Tensor) -> tuple[list[th.Tensor], th.Tensor]:
-        n = self.branches * self.hidden_dim
-        hs = list(latent[:, :n].split(self.hidden_dim, dim=1)) if self.hidden_dim else [latent[:, :0]] * self.branches
-        a = latent[:, n:].reshape(-1, self.n_sources, self.action_dim)
-        return hs, a
 
 
 class MultipolarHead(TransferHead):
@@ -78,15 +74,15 @@ class MultipolarHead(TransferHead):
     def aggregate(self, a: th.Tensor) -> th.Tensor:
         return (self.theta_agg * a).mean(dim=1)  # Eq. 2
 
-    def residual(self, h: th.Tensor) -> th.Tensor:
-        return self.aux(h) if self.state_aux else self.aux_bias.expand(h.shape[0], -1)
+    def residual(self, hs: tuple[th.Tensor, ...]) -> th.Tensor:
+        return self.aux(hs[0]) if self.state_aux else self.aux_bias  # (broadcast over the batch)
 
-    def forward(self, latent: th.Tensor) -> th.Tensor:
-        (h,), a = self.split(latent)
+    def forward(self, latent: Latent) -> th.Tensor:
+        hs, a = latent
         f_agg = self.aggregate(a)
         if self.pre_tanh:
             f_agg = to_pre_tanh(f_agg)
-        return f_agg + self.residual(h)  # Eq. 3
+        return f_agg + self.residual(hs)  # Eq. 3
 
 
 class A2THead(TransferHead):
@@ -112,8 +108,8 @@ class A2THead(TransferHead):
     def weights(self, h_att: th.Tensor) -> th.Tensor:
         return th.softmax(self.attention(h_att), dim=-1)
 
-    def forward(self, latent: th.Tensor) -> th.Tensor:
-        (h_base, h_att), a = self.split(latent)
+    def forward(self, latent: Latent) -> th.Tensor:
+        (h_base, h_att), a = latent
         base = self.base(h_base)
         if self.pre_tanh:
             base = th.tanh(base)

@@ -1,4 +1,4 @@
-"""SB3 policies whose actor is a transfer head over frozen sources (MULTIPOLAR, its ablations, RPL).
+"""SB3 policies whose actor is a transfer head over frozen sources (MULTIPOLAR, ablations, RPL, A2T).
 
 The env must be wrapped in `SourceActions`, so observations are {"obs": s_t, "sources": A_t}:
 
@@ -6,9 +6,9 @@ The env must be wrapped in `SourceActions`, so observations are {"obs": s_t, "so
     from multipolar_cli.policies import MultipolarPolicy
     model = PPO(MultipolarPolicy, SourceActions(venv, bank), policy_kwargs=dict(net_arch=[64, 64]))
 
-The source actions reach the head through the actor latent, so SB3's own forward /
-evaluate_actions / predict code runs unchanged: the features are [s_t, vec(A_t)], the MLP
-extractor applies the policy and value MLPs to s_t only and appends vec(A_t) to the actor latent.
+SB3's own forward / evaluate_actions / predict code runs unchanged. The features extractor gives
+the pair (s_t, A_t); the MLP extractor maps it to the actor latent (h(s_t), A_t) and the critic
+latent h_vf(s_t); the action net is the transfer head, F = head(h, A_t). The critic never sees A_t.
 """
 
 from __future__ import annotations
@@ -26,21 +26,22 @@ from torch import nn
 
 from multipolar_cli.heads import METHODS, policy_branches
 
+Features = tuple[th.Tensor, th.Tensor]  # (s_t flattened, A_t of shape (N, K, D))
+
 
 class SourceObsExtractor(BaseFeaturesExtractor):
-    """{"obs": s_t, "sources": A_t} -> [s_t, vec(A_t)]."""
+    """{"obs": s_t, "sources": A_t} -> (s_t, A_t)."""
 
     def __init__(self, observation_space: spaces.Dict):
         self.obs_dim = int(np.prod(observation_space["obs"].shape))
-        self.sources_shape = tuple(observation_space["sources"].shape)
-        super().__init__(observation_space, features_dim=self.obs_dim + int(np.prod(self.sources_shape)))
+        super().__init__(observation_space, features_dim=self.obs_dim)
 
-    def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:
-        return th.cat([observations["obs"].flatten(1), observations["sources"].flatten(1)], dim=1)
+    def forward(self, observations: dict[str, th.Tensor]) -> Features:
+        return observations["obs"].flatten(1), observations["sources"]
 
 
 class ObsOnlyExtractor(BaseFeaturesExtractor):
-    """{"obs": s_t, "sources": A_t} -> s_t (for critics, which never see the sources)."""
+    """{"obs": s_t, "sources": A_t} -> s_t (for SAC's critics, which never see the sources)."""
 
     def __init__(self, observation_space: spaces.Dict):
         super().__init__(observation_space, features_dim=int(np.prod(observation_space["obs"].shape)))
@@ -61,11 +62,8 @@ def _head(method: str) -> tuple[type, dict]:
 
 
 class PolicyBranches(nn.Module):
-    """B MLPs over s_t with the baseline's hidden architecture, their features side by side.
-
-    MULTIPOLAR reads one (F_aux's hidden layers), A2T two (base and attention networks), the
-    state-independent ablation none.
-    """
+    """B MLPs over s_t with the baseline's hidden architecture: MULTIPOLAR reads one (F_aux's
+    hidden layers), A2T two (base and attention networks), the state-independent ablation none."""
 
     def __init__(self, obs_dim: int, net_arch: list[int], activation_fn: type[nn.Module], n: int):
         super().__init__()
@@ -73,34 +71,33 @@ class PolicyBranches(nn.Module):
                                   for _ in range(n))
         self.hidden_dim = (net_arch[-1] if net_arch else obs_dim) if n else 0
 
-    def forward(self, s: th.Tensor) -> th.Tensor:
-        return th.cat([net(s) for net in self.nets], dim=1) if self.nets else s[:, :0]
+    def forward(self, s: th.Tensor) -> tuple[th.Tensor, ...]:
+        return tuple(net(s) for net in self.nets)
 
 
 class SourcePassthroughMlp(nn.Module):
-    """SB3's mlp_extractor role: actor latent [h_1(s_t), ..., h_B(s_t), vec(A_t)], critic latent h_vf(s_t)."""
+    """SB3's mlp_extractor role: actor latent (h(s_t), A_t), critic latent h_vf(s_t)."""
 
-    def __init__(self, obs_dim: int, n_source_values: int, net_arch: Any, activation_fn: type[nn.Module],
-                 branches: int, device: Any = "cpu"):
+    def __init__(self, obs_dim: int, net_arch: Any, activation_fn: type[nn.Module], branches: int,
+                 device: Any = "cpu"):
         super().__init__()
         pi_arch, vf_arch = (net_arch.get("pi", []), net_arch.get("vf", [])) if isinstance(net_arch, dict) \
             else (net_arch, net_arch)
-        self.obs_dim = obs_dim
         self.policy_net = PolicyBranches(obs_dim, pi_arch, activation_fn, branches).to(device)
         self.value_net = nn.Sequential(*create_mlp(obs_dim, -1, list(vf_arch), activation_fn)).to(device)
         self.hidden_dim_pi = self.policy_net.hidden_dim
-        self.latent_dim_pi = branches * self.hidden_dim_pi + n_source_values
+        self.latent_dim_pi = self.hidden_dim_pi  # only sizes SB3's placeholder action net
         self.latent_dim_vf = vf_arch[-1] if vf_arch else obs_dim
 
-    def forward(self, features: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+    def forward(self, features: Features) -> tuple[tuple, th.Tensor]:
         return self.forward_actor(features), self.forward_critic(features)
 
-    def forward_actor(self, features: th.Tensor) -> th.Tensor:
-        s, a = features[:, : self.obs_dim], features[:, self.obs_dim :]
-        return th.cat([self.policy_net(s), a], dim=1)
+    def forward_actor(self, features: Features) -> tuple[tuple[th.Tensor, ...], th.Tensor]:
+        s, a = features
+        return self.policy_net(s), a
 
-    def forward_critic(self, features: th.Tensor) -> th.Tensor:
-        return self.value_net(features[:, : self.obs_dim])
+    def forward_critic(self, features: Features) -> th.Tensor:
+        return self.value_net(features[0])
 
 
 class MultipolarPolicy(ActorCriticPolicy):
@@ -123,8 +120,7 @@ class MultipolarPolicy(ActorCriticPolicy):
         return int(self.observation_space["sources"].shape[0])
 
     def _build_mlp_extractor(self) -> None:
-        obs_dim = self.features_extractor.obs_dim
-        self.mlp_extractor = SourcePassthroughMlp(obs_dim, self.features_dim - obs_dim, self.net_arch,
+        self.mlp_extractor = SourcePassthroughMlp(self.features_extractor.obs_dim, self.net_arch,
                                                   self.activation_fn, policy_branches(self.method), self.device)
 
     def _build(self, lr_schedule) -> None:
@@ -169,16 +165,13 @@ class MultipolarActor(Actor):
         self.log_std = nn.Linear(hidden or obs_dim, d)
         self.register_buffer("action_low", th.as_tensor(action_space.low, dtype=th.float32))
         self.register_buffer("action_high", th.as_tensor(action_space.high, dtype=th.float32))
-        self.obs_dim = obs_dim
 
     def get_action_dist_params(self, obs):
-        features = self.extract_features(obs, self.features_extractor)
-        s, a = features[:, : self.obs_dim], features[:, self.obs_dim :]
-        k, d = self.mu.n_sources, self.mu.action_dim
-        a = 2.0 * (a.view(-1, k, d) - self.action_low) / (self.action_high - self.action_low) - 1.0
-        h = self.latent_pi(s)
-        mean = self.mu(th.cat([h, a.flatten(1)], dim=1))
-        log_std = th.clamp(self.log_std(h[:, : self.mu.hidden_dim] if self.mu.hidden_dim else s), LOG_STD_MIN, LOG_STD_MAX)
+        s, a = self.extract_features(obs, self.features_extractor)
+        a = 2.0 * (a - self.action_low) / (self.action_high - self.action_low) - 1.0  # to SAC's [-1, 1]
+        hs = self.latent_pi(s)
+        mean = self.mu((hs, a))
+        log_std = th.clamp(self.log_std(hs[0] if hs else s), LOG_STD_MIN, LOG_STD_MAX)
         return mean, log_std, {}
 
     def _get_constructor_parameters(self) -> dict[str, Any]:

@@ -87,18 +87,26 @@ class SourceActor:
 
 
 class _StackedMLP:
-    """G same-shaped sources: weights stacked to (G, in, out), evaluated with torch.baddbmm."""
+    """G same-shaped sources, weights stacked to (G, in, out): one batched matmul per layer.
+
+    NumPy rather than torch: at these sizes (a few envs, 64-unit layers) per-call overhead
+    dominates, and NumPy's is several times smaller (benchmarks/throughput.py).
+    """
 
     def __init__(self, sources: Sequence[SourceActor]):
         s0 = sources[0]
         self.n = len(sources)
-        self.weights = [th.from_numpy(np.stack([s.weights[l].T for s in sources]).astype(np.float32)).contiguous()
+        self.weights = [np.ascontiguousarray(np.stack([s.weights[l].T for s in sources]), dtype=np.float32)
                         for l in range(len(s0.weights))]
-        self.biases = [th.from_numpy(np.stack([s.biases[l] for s in sources]).astype(np.float32))[:, None, :]
+        self.biases = [np.stack([s.biases[l] for s in sources]).astype(np.float32)[:, None, :]
                        for l in range(len(s0.biases))]
-        self.activation = th.tanh if s0.activation == "tanh" else th.relu
+        # without per-source statistics every source reads the same input: layer 1 is one GEMM
+        self.w1_joint = np.ascontiguousarray(np.concatenate([s.weights[0].T for s in sources], axis=1),
+                                             dtype=np.float32)
+        self.activation = np.tanh if s0.activation == "tanh" else (lambda x: np.maximum(x, 0, out=x))
         self.output = s0.output
         self.action_dim = s0.action_dim
+        self.hidden0 = s0.weights[0].shape[0]
         obs_dim = s0.obs_dim
         self.normalized = any(s.obs_mean is not None for s in sources)
         mean = np.zeros((self.n, 1, obs_dim))
@@ -110,28 +118,30 @@ class _StackedMLP:
                 std[g, 0] = np.sqrt(s.obs_var + s.obs_epsilon)
                 clip[g] = s.obs_clip
         self.mean, self.std, self.clip = mean, std, clip
+        self.eye = np.eye(self.action_dim, dtype=np.float32)
         if s0.output != "argmax":
-            self.low = th.from_numpy(np.stack([s.action_low for s in sources]).astype(np.float32))[:, None, :]
-            self.high = th.from_numpy(np.stack([s.action_high for s in sources]).astype(np.float32))[:, None, :]
+            self.low = np.stack([s.action_low for s in sources]).astype(np.float32)[:, None, :]
+            self.high = np.stack([s.action_high for s in sources]).astype(np.float32)[:, None, :]
 
-    @th.inference_mode()
-    def __call__(self, obs: np.ndarray) -> th.Tensor:
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
         """(N, obs_dim) raw observations -> (G, N, D) actions."""
         if self.normalized:  # each source sees the observation normalised with its own statistics
-            h = th.from_numpy(np.clip((obs[None] - self.mean) / self.std, -self.clip, self.clip).astype(np.float32))
+            x = np.clip((obs[None] - self.mean) / self.std, -self.clip, self.clip).astype(np.float32)
+            h = np.matmul(x, self.weights[0])
         else:
-            h = th.from_numpy(obs.astype(np.float32)).expand(self.n, -1, -1)
-        last = len(self.weights) - 1
-        for l, (w, b) in enumerate(zip(self.weights, self.biases)):
-            h = th.baddbmm(b, h, w)
-            if l < last:
-                h = self.activation(h)
+            x = obs.astype(np.float32, copy=False)
+            h = (x @ self.w1_joint).reshape(len(obs), self.n, self.hidden0).transpose(1, 0, 2)
+        h += self.biases[0]
+        for w, b in zip(self.weights[1:], self.biases[1:]):
+            h = self.activation(h)
+            h = np.matmul(h, w)
+            h += b
         if self.output == "argmax":
-            return th.nn.functional.one_hot(h.argmax(-1), self.action_dim).to(th.float32)
+            return self.eye[h.argmax(-1)]
         if self.output == "clip":
-            return th.maximum(th.minimum(h, self.high), self.low)
+            return np.clip(h, self.low, self.high)
         # SAC: tanh squashing, then SB3's unscale_action to the env's bounds
-        return self.low + 0.5 * (th.tanh(h) + 1.0) * (self.high - self.low)
+        return self.low + 0.5 * (np.tanh(h) + 1.0) * (self.high - self.low)
 
 
 class SourceBank:
@@ -153,10 +163,10 @@ class SourceBank:
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         obs = np.asarray(obs).reshape(-1, self.obs_dim)
         if len(self._groups) == 1:
-            return self._groups[0][1](obs).transpose(0, 1).numpy()
+            return np.ascontiguousarray(self._groups[0][1](obs).transpose(1, 0, 2))
         out = np.empty((obs.shape[0], self.n_sources, self.action_dim), dtype=np.float32)
         for idx, mlp in self._groups:
-            out[:, idx, :] = mlp(obs).transpose(0, 1).numpy()
+            out[:, idx, :] = mlp(obs).transpose(1, 0, 2)
         return out
 
 

@@ -18,10 +18,11 @@ from multipolar_cli.training import build_model, make_venv
 from tests.test_sources_zoo import random_actor
 
 
-def latent(rng, n, h, k, d, a=None):
+def latent(rng, n, h, k, d):
+    """Base and attention features side by side, A_t, and the head's input ((h_base, h_att), A_t)."""
     hs = th.tensor(rng.normal(size=(n, 2 * h)), dtype=th.float32)
-    a = th.tensor(rng.normal(size=(n, k, d)) if a is None else a, dtype=th.float32)
-    return hs, a, th.cat([hs, a.flatten(1)], 1)
+    a = th.tensor(rng.normal(size=(n, k, d)), dtype=th.float32)
+    return hs, a, ((hs[:, :h], hs[:, h:]), a)
 
 
 def test_attention_weights_are_a_distribution_over_k_plus_one(rng):
@@ -64,7 +65,7 @@ def test_forced_attention_reproduces_that_source_continuous(rng, j):
     sac = A2THead(4, 3, 2, pre_tanh=True)
     force_attention(sac, j)
     a01 = th.tanh(a)  # SAC: actions in [-1, 1]; tanh of the mean gives the source's action back
-    x01 = th.cat([x[:, :8], a01.flatten(1)], 1)
+    x01 = (x[0], a01)
     with th.no_grad():
         assert th.allclose(th.tanh(sac(x01)), a01[:, j], atol=1e-5)
 

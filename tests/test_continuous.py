@@ -26,7 +26,7 @@ def test_pre_tanh_head_by_hand():
         head.aux.weight.copy_(th.tensor([[0.5], [0.0]]))
         head.aux.bias.zero_()
     a = th.tensor([[[0.2, -0.4], [0.1, 0.6]]])  # already in [-1, 1]
-    x = th.cat([th.tensor([[2.0]]), a.flatten(1)], 1)
+    x = ((th.tensor([[2.0]]),), a)
     # F_agg = mean([[0.2, -0.8], [0.3, 0.6]]) = [0.25, -0.1]; F = atanh(F_agg) + [1.0, 0]
     expected = th.atanh(th.tensor([[0.25, -0.1]])) + th.tensor([[1.0, 0.0]])
     assert th.allclose(head(x), expected, atol=1e-6)
@@ -69,7 +69,7 @@ def test_sac_actor_mean_is_atanh_of_rescaled_aggregate_plus_residual(rng):
     t = model.policy.obs_to_tensor(obs)[0]
     with th.no_grad():
         mean, log_std, _ = actor.get_action_dist_params(t)
-        h = actor.latent_pi(t["obs"])
+        (h,) = actor.latent_pi(t["obs"])
         f_agg = (actor.mu.theta_agg * t["sources"]).mean(1)  # LunarLander's bounds are [-1, 1]
         expected = th.atanh(f_agg.clamp(-1 + TANH_EPS, 1 - TANH_EPS)) + actor.mu.aux(h)
     assert th.allclose(mean, expected, atol=1e-5)

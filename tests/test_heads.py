@@ -15,9 +15,10 @@ def make_head(k, d, h, **opts):
 
 
 def latent(h_vals, a_vals):
-    h = th.tensor(h_vals, dtype=th.float32)
-    a = th.tensor(a_vals, dtype=th.float32)
-    return th.cat([h, a.flatten(1)], dim=1)
+    """The actor latent a head reads: ((h,), A_t)."""
+    h = th.tensor(np.asarray(h_vals), dtype=th.float32)
+    a = th.tensor(np.asarray(a_vals), dtype=th.float32)
+    return (h,), a
 
 
 def test_initial_state_is_ones_and_small_residual():

@@ -44,7 +44,7 @@ def test_discrete_policy_logits_are_eq3(rng, method):
         if method == "multipolar-no-aux-state":
             aux = head.aux_bias.expand(a.shape[0], -1)
         else:
-            aux = head.aux(model.policy.mlp_extractor.policy_net(t["obs"]))
+            aux = head.aux(model.policy.mlp_extractor.policy_net(t["obs"])[0])
         logits = (head.theta_agg * a).mean(1) + aux
     np.testing.assert_allclose(dist.distribution.probs.numpy(), th.softmax(logits, -1).numpy(), atol=1e-6)
     # the sources saw raw observations: A_t equals the bank on the unnormalised obs
@@ -82,7 +82,7 @@ def test_continuous_ppo_mean_is_eq3_and_log_std_state_independent(rng):
         t = obs_tensor(model, obs)
         dist = model.policy.get_distribution(t)
         head = model.policy.action_net
-        mean = (head.theta_agg * t["sources"]).mean(1) + head.aux(model.policy.mlp_extractor.policy_net(t["obs"]))
+        mean = (head.theta_agg * t["sources"]).mean(1) + head.aux(model.policy.mlp_extractor.policy_net(t["obs"])[0])
     np.testing.assert_allclose(dist.distribution.mean.numpy(), mean.numpy(), atol=1e-6)
     std = dist.distribution.stddev.numpy()
     assert np.allclose(std, std[0])  # one log-std vector for all states
