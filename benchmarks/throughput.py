@@ -1,0 +1,145 @@
+"""Throughput of MULTIPOLAR against plain SB3 PPO, measured side by side in one run.
+
+    .venv/bin/python benchmarks/throughput.py                 # CartPole and Hopper, K = 1, 4, 16, 64
+    .venv/bin/python benchmarks/throughput.py --envs cartpole --reps 3 --json out.json
+
+Runs alternate (plain, K=1, K=4, ... then again) so that machine drift hits all of them alike; each
+figure is the median over repetitions. Every run uses the env's paper preset, identical for plain
+PPO (`MlpPolicy`) and MULTIPOLAR (`multipolar transfer`'s own code path), one torch thread.
+Source policies are random MLPs of the zoo's architecture: speed does not depend on their skill.
+Also measured: inference of a trained target alone (sources + policy, deterministic action from a
+raw observation) against one MLP of the same size, for a batch of 1 and of 1024.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+
+import numpy as np
+import torch as th
+
+from multipolar_cli.config import resolve
+from multipolar_cli.envs import get_family
+from multipolar_cli.sources import SourceActor, SourceBank
+from multipolar_cli.training import build_model, make_venv
+
+STEPS = {"cartpole": 20_480, "acrobot": 16_384, "hopper": 32_768, "ant": 16_384, "pendulum-swingup": 32_768,
+         "lunarlander": 2_000}
+
+
+def random_sources(k: int, obs_dim: int, d: int, hidden: list[int], activation: str, output: str,
+                   low=None, high=None, seed: int = 0) -> list[SourceActor]:
+    rng = np.random.default_rng(seed)
+    sizes = [obs_dim, *hidden, d]
+    out = []
+    for _ in range(k):
+        w = [(rng.normal(size=(sizes[i + 1], sizes[i])) / np.sqrt(sizes[i])).astype(np.float32)
+             for i in range(len(sizes) - 1)]
+        b = [np.zeros(sizes[i + 1], np.float32) for i in range(len(sizes) - 1)]
+        out.append(SourceActor(w, b, activation, output, obs_mean=rng.normal(size=obs_dim),
+                               obs_var=rng.uniform(0.5, 2, size=obs_dim), action_low=low, action_high=high))
+    return out
+
+
+def sources_for(family_name: str, k: int) -> SourceBank:
+    family = get_family(family_name)
+    cfg = resolve(family)
+    env = family.make({p.name: (p.low + p.high) / 2 for p in family.params})
+    obs_dim = env.observation_space.shape[0]
+    if hasattr(env.action_space, "n"):
+        return SourceBank(random_sources(k, obs_dim, int(env.action_space.n), cfg.net_arch, cfg.activation, "argmax"))
+    low, high = env.action_space.low.astype(np.float32), env.action_space.high.astype(np.float32)
+    output = "tanh" if cfg.algorithm == "sac" else "clip"
+    return SourceBank(random_sources(k, obs_dim, len(low), cfg.net_arch, cfg.activation, output, low, high))
+
+
+def train_speed(family_name: str, k: int, steps: int) -> float:
+    """Env steps per second of one training run (model built outside the timed part)."""
+    family = get_family(family_name)
+    cfg = resolve(family, timesteps=steps)
+    params = {p.name: (p.low + p.high) / 2 for p in family.params}
+    bank = sources_for(family_name, k) if k else None
+    venv = make_venv(family, params, cfg, seed=0, bank=bank)
+    model = build_model(cfg, venv, seed=0, method="multipolar" if k else "mlp")
+    t0 = time.perf_counter()
+    model.learn(steps)
+    elapsed = time.perf_counter() - t0
+    venv.close()
+    return model.num_timesteps / elapsed
+
+
+def inference_speed(family_name: str, k: int, batch: int, seconds: float = 1.0) -> float:
+    """Deterministic actions per second from raw observations: sources + policy (k > 0), or one MLP."""
+    family = get_family(family_name)
+    cfg = resolve(family, timesteps=1000).model_copy(update={"n_envs": 1})
+    params = {p.name: (p.low + p.high) / 2 for p in family.params}
+    bank = sources_for(family_name, k) if k else None
+    venv = make_venv(family, params, cfg, seed=0, bank=bank)
+    model = build_model(cfg, venv, seed=0, method="multipolar" if k else "mlp")
+    obs_dim = venv.observation_space["obs"].shape[0] if k else venv.observation_space.shape[0]
+    raw = np.random.default_rng(0).normal(size=(batch, obs_dim)).astype(np.float32)
+
+    def act():
+        obs = {"obs": raw, "sources": bank(raw)} if k else raw
+        return model.predict(obs, deterministic=True)[0]
+
+    act()
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        act()
+        n += 1
+    return n * batch / (time.perf_counter() - t0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--envs", default="cartpole,hopper")
+    ap.add_argument("--k", default="1,4,16,64")
+    ap.add_argument("--reps", type=int, default=2)
+    ap.add_argument("--steps", type=int, default=None, help="env steps per run (default per env)")
+    ap.add_argument("--json", default=None, help="also write the results to this file")
+    args = ap.parse_args(argv)
+    th.set_num_threads(1)
+    ks = [int(x) for x in args.k.split(",")]
+    results = {"training": [], "inference": []}
+    for env in args.envs.split(","):
+        steps = args.steps or STEPS[env]
+        speeds: dict[int, list[float]] = {k: [] for k in [0, *ks]}
+        for rep in range(args.reps):
+            for k in speeds:
+                speeds[k].append(train_speed(env, k, steps))
+                print(f"{env} rep {rep} K={k}: {speeds[k][-1]:,.0f} steps/s", file=sys.stderr)
+        base = statistics.median(speeds[0])
+        for k, v in speeds.items():
+            results["training"].append({"env": env, "K": k, "method": "mlp" if k == 0 else "multipolar",
+                                        "steps_per_s": statistics.median(v), "ratio": statistics.median(v) / base,
+                                        "runs": [round(x, 1) for x in v]})
+        for batch in (1, 1024):
+            mlp = inference_speed(env, 0, batch)
+            for k in ks:
+                v = inference_speed(env, k, batch)
+                results["inference"].append({"env": env, "K": k, "batch": batch, "actions_per_s": v,
+                                             "mlp_actions_per_s": mlp, "ratio": v / mlp})
+
+    print("\ntraining throughput (env steps/s, median of runs; ratio = MULTIPOLAR / plain PPO)")
+    print(f"{'env':<18}{'method':<14}{'K':>4}{'steps/s':>12}{'ratio':>8}")
+    for r in results["training"]:
+        print(f"{r['env']:<18}{r['method']:<14}{r['K']:>4}{r['steps_per_s']:>12,.0f}{r['ratio']:>8.3f}")
+    print("\ninference of a trained target (sources + policy) vs one MLP of the same size (actions/s)")
+    print(f"{'env':<18}{'K':>4}{'batch':>7}{'target':>14}{'MLP':>14}{'ratio':>8}")
+    for r in results["inference"]:
+        print(f"{r['env']:<18}{r['K']:>4}{r['batch']:>7}{r['actions_per_s']:>14,.0f}{r['mlp_actions_per_s']:>14,.0f}"
+              f"{r['ratio']:>8.3f}")
+    print("\n" + json.dumps(results))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
