@@ -40,6 +40,7 @@ SetOpt = Annotated[list[str], typer.Option("--set", help="Override a hyperparame
 ConfigOpt = Annotated[Optional[Path], typer.Option("--config", help="YAML file of hyperparameter overrides.")]
 JobsOpt = Annotated[int, typer.Option("-j", "--jobs", help="Runs in parallel (one process each).")]
 ThreadsOpt = Annotated[int, typer.Option("--threads", help="Torch threads per run.")]
+OverwriteRunsOpt = Annotated[bool, typer.Option("--overwrite", help="Retrain runs whose folder is already complete.")]
 
 
 def parse_ints(text: str, what: str) -> list[int]:
@@ -86,9 +87,8 @@ def _fmt(x: float | None) -> str:
 
 def _finish(outcomes) -> None:
     failed = [o for o in outcomes if not o.ok]
-    for o in failed:
-        err.print(f"[red]failed[/red] {o.label}: {o.error}")
     if failed:
+        err.print(f"[red]{len(failed)} of {len(outcomes)} runs failed[/red] (see above)")
         raise typer.Exit(1)
 
 
@@ -249,6 +249,7 @@ def transfer(
     config: ConfigOpt = None,
     allow_own_source: Annotated[bool, typer.Option("--allow-own-source",
                                                    help="Allow a source trained on the target's instance.")] = False,
+    overwrite: OverwriteRunsOpt = False,
     threads: ThreadsOpt = 1,
 ) -> None:
     """Train target agents: every combination of targets x methods x seeds.
@@ -284,7 +285,69 @@ def transfer(
         for m in methods:
             check_sources(family, t, entries, m, allow_own=allow_own_source)
             for s in seeds:
-                plan.append(make_transfer_job(family, t, m, s, cfg, entries, zoo_obj, runs, str(instances_file)))
+                plan.append(make_transfer_job(family, t, m, s, cfg, entries, zoo_obj, runs, str(instances_file),
+                                              overwrite))
+    outcomes = run_jobs(plan, workers=jobs, threads=threads, console=err)
+    _print_runs(outcomes, cfg.timesteps)
+    _finish(outcomes)
+
+
+@app.command("sweep")
+def sweep(
+    instances_file: Annotated[Path, typer.Option("--instances", help="Instances JSON holding the targets.")],
+    targets: Annotated[str, typer.Option("--targets", help="Target instance ids: 8-15.")],
+    methods: Annotated[str, typer.Option("--methods", help="Comma list, e.g. mlp,rpl,a2t,multipolar.")]
+    = "mlp,rpl,a2t,multipolar",
+    k: Annotated[int, typer.Option("--k", help="Sources per set (K).")] = 4,
+    source_sets: Annotated[int, typer.Option("--source-sets", help="Random source sets per target.")] = 3,
+    seeds: Annotated[str, typer.Option("--seeds", help="Training seeds: 1,2,3.")] = "1,2,3",
+    timesteps: Annotated[Optional[int], typer.Option("--timesteps", help="Budget (default: the paper's).")] = None,
+    runs: Annotated[Path, typer.Option("--runs", help="Folder for run folders.")] = Path("runs"),
+    zoo: ZooOpt = None,
+    pool: Annotated[Optional[str], typer.Option("--pool", help="Draw sources only from these zoo ids.")] = None,
+    sampling_seed: Annotated[int, typer.Option("--sampling-seed", help="Seed of the source-set draws.")] = 0,
+    jobs: JobsOpt = 1,
+    sets: SetOpt = [],
+    config: ConfigOpt = None,
+    overwrite: OverwriteRunsOpt = False,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the plan, run nothing.")] = False,
+    threads: ThreadsOpt = 1,
+) -> None:
+    """The paper's protocol: per target, random K-source sets from the zoo x methods x seeds.
+
+    Finished runs are kept, so an interrupted sweep resumes where it stopped.
+
+    Example: multipolar sweep --instances zoo/instances/cartpole.json --targets 8-15 \\
+    --methods mlp,rpl,a2t,multipolar --k 4 --source-sets 3 --seeds 1,2,3 --timesteps 100000 -j 2
+    """
+    from multipolar_cli import instances
+    from multipolar_cli import sweep as sweep_lib
+    from multipolar_cli.config import resolve
+    from multipolar_cli.envs import get_family
+    from multipolar_cli.errors import UserError
+    from multipolar_cli.heads import ALL_METHODS
+    from multipolar_cli.runner import run_jobs
+    from multipolar_cli.zoo import Zoo
+
+    method_list = parse_names(methods, "--methods")
+    for m in method_list:
+        if m not in ALL_METHODS:
+            raise UserError(f"unknown method {m!r} (known: {', '.join(ALL_METHODS)})")
+    if k < 1 or source_sets < 1:
+        raise UserError("--k and --source-sets must be at least 1")
+    inst_set = instances.read(instances_file)
+    family = get_family(inst_set.family)
+    cfg = resolve(family, _overrides(config, sets), timesteps)
+    zoo_obj = Zoo(zoo)
+    ids = parse_names(pool, "--pool") if pool is not None else [m.id for m in zoo_obj.list(family.name)]
+    entries = [zoo_obj.load(i) for i in ids]
+    plan = sweep_lib.plan(family, [inst_set.get(t) for t in parse_ints(targets, "--targets")], method_list,
+                          parse_ints(seeds, "--seeds"), cfg, entries, zoo_obj, runs, k, source_sets,
+                          sampling_seed, str(instances_file), overwrite)
+    if dry_run:
+        for job in plan:
+            print(f"{job.name}\t{','.join(job.sources) or '-'}")
+        return
     outcomes = run_jobs(plan, workers=jobs, threads=threads, console=err)
     _print_runs(outcomes, cfg.timesteps)
     _finish(outcomes)

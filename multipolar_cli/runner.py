@@ -69,6 +69,18 @@ def _worker_run(index: int, job: Any) -> dict[str, Any]:
     return execute(job, report)
 
 
+def _announce(console: Console, o: Outcome) -> None:
+    """One line per finished job: the record that survives in logs where bars do not render."""
+    if not o.ok:
+        console.print(f"[red]failed[/red] {o.label}: {o.error}", highlight=False)
+    elif o.result.get("skipped"):
+        console.print(f"[dim]kept[/dim] {o.label} (already complete)", highlight=False)
+    else:
+        r = o.result.get("final_return")
+        console.print(f"[green]done[/green] {o.label}: final return {'n/a' if r is None else f'{r:.1f}'}",
+                      highlight=False)
+
+
 def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: Console | None = None) -> list[Outcome]:
     """Run every job; a failing job is reported and does not stop the others."""
     console = console or Console(stderr=True)
@@ -93,6 +105,7 @@ def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: C
                 except Exception as e:  # noqa: BLE001 - one failing run must not stop a sweep
                     outcomes[i] = Outcome(job.label, False, error=f"{type(e).__name__}: {e}")
                     console.print(traceback.format_exc(), style="dim")
+                _announce(console, outcomes[i])
         else:
             ctx = mp.get_context("spawn")
             q = ctx.Queue()
@@ -119,6 +132,7 @@ def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: C
                             outcomes[i] = Outcome(jobs[i].label, False, error=str(e))
                         except Exception as e:  # noqa: BLE001
                             outcomes[i] = Outcome(jobs[i].label, False, error=f"{type(e).__name__}: {e}")
+                        _announce(console, outcomes[i])
             finally:
                 stop.set()
                 drainer.join()

@@ -191,6 +191,7 @@ class TransferJob:
     name: str
     snapshots: int = 50  # theta_agg snapshots over training
     meta: dict = field(default_factory=dict)
+    overwrite: bool = False  # retrain even if a complete run folder of this name exists
 
     @property
     def label(self) -> str:
@@ -239,7 +240,7 @@ def run_name(family: str, method: str, k: int, instance_id: int, seed: int, fing
 
 def make_transfer_job(family: EnvFamily, target: Instance, method: str, seed: int, cfg: TrainConfig,
                       entries: Sequence[ZooEntry], zoo: Zoo, runs: str | Path,
-                      instances_file: str | None = None) -> TransferJob:
+                      instances_file: str | None = None, overwrite: bool = False) -> TransferJob:
     used = sources_for(method, entries)
     ids = [e.meta.id for e in used]
     hashes = [e.meta.content_hash for e in used]
@@ -249,7 +250,7 @@ def make_transfer_job(family: EnvFamily, target: Instance, method: str, seed: in
     return TransferJob(
         family=family.name, instance=target.model_dump(), method=method, seed=seed, config=config,
         sources=ids, source_hashes=hashes, zoo=str(zoo.root), runs=str(runs), name=name,
-        meta={"instances_file": instances_file},
+        meta={"instances_file": instances_file}, overwrite=overwrite,
     )
 
 
@@ -264,6 +265,10 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
     inst = Instance.model_validate(job.instance)
     cfg = resolve(family, job.config)
     final_dir = Path(job.runs) / job.name
+    done = completed_run(final_dir)
+    if done is not None and not job.overwrite:  # the name covers everything that determines the run
+        report(done.get("timesteps", 0), done.get("final_return"))
+        return {"name": job.name, "path": str(final_dir), "final_return": done.get("final_return"), "skipped": True}
     work = Path(job.runs) / f"{job.name}.partial"
     if work.exists():
         shutil.rmtree(work)
@@ -315,6 +320,15 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
         shutil.rmtree(final_dir)
     work.rename(final_dir)
     return {"name": job.name, "path": str(final_dir), "final_return": status["final_return"]}
+
+
+def completed_run(run_dir: Path) -> dict | None:
+    """The status of a finished run folder, or None."""
+    try:
+        status = json.loads((run_dir / "status.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return status if status.get("status") == "done" else None
 
 
 def save_target_policy(path: Path, model: BaseAlgorithm, config: dict) -> None:

@@ -234,3 +234,59 @@ def test_train_source_refuses_to_overwrite(tiny_zoo, tmp_path):
                               "--zoo", str(zoo)), "no instance 99")
     assert_user_error(run_cli("train-source", "--instances", str(tiny_zoo["cartpole"]), "--ids", "0",
                               "--seeds", "5", "--zoo", str(zoo), "--set", "gamma=7"), "invalid hyperparameters")
+
+
+SMALL = {  # a few hundred steps per env, in a couple of seconds each
+    "lunarlander": ["--set", "learning_starts=50", "--set", "batch_size=32"],
+    "hopper": ["--set", "n_envs=2", "--set", "n_steps=128", "--set", "batch_size=64", "--set", "n_epochs=2"],
+    "ant": ["--set", "n_envs=2", "--set", "n_steps=128", "--set", "batch_size=64", "--set", "n_epochs=2"],
+    "pendulum-swingup": ["--set", "n_envs=2", "--set", "n_steps=128", "--set", "batch_size=64", "--set", "n_epochs=2"],
+}
+
+
+@pytest.mark.parametrize("env", list(SMALL))
+def test_every_command_on_continuous_envs(env, tmp_path):
+    inst, zoo, runs = tmp_path / "i.json", tmp_path / "zoo", tmp_path / "runs"
+    run_cli("sample-envs", env, "-n", "3", "--seed", "1", "-o", str(inst), check=True)
+    steps = "200" if env == "lunarlander" else "256"
+    run_cli("train-source", "--instances", str(inst), "--ids", "0,1", "--timesteps", steps, "--zoo", str(zoo),
+            *SMALL[env], check=True)
+    listed = json.loads(run_cli("zoo", "list", "--env", env, "--zoo", str(zoo), "--json", check=True).stdout)
+    assert [r["id"] for r in listed] == [f"{env}-i0-s1", f"{env}-i1-s1"]
+    shown = json.loads(run_cli("zoo", "show", f"{env}-i0-s1", "--zoo", str(zoo), check=True).stdout)
+    assert shown["architecture"]["output"] == ("tanh" if env == "lunarlander" else "clip")
+    assert shown["obs_norm"]["enabled"] == (env != "lunarlander")  # VecNormalize where the paper used it
+    proc = run_cli("transfer", "--instances", str(inst), "--target", "2", "--sources", f"{env}-i0-s1,{env}-i1-s1",
+                   "--method", "mlp,rpl,multipolar,multipolar-fixed-agg,multipolar-no-aux-state,a2t",
+                   "--timesteps", steps, "--zoo", str(zoo), "--runs", str(runs), *SMALL[env])
+    assert proc.returncode == 0, proc.stderr
+    rows = json.loads(run_cli("report", str(runs), "--at", steps, "--format", "json", check=True).stdout)
+    assert {(r["method"], r["K"]) for r in rows} == {
+        ("mlp", 0), ("rpl", 1), ("multipolar", 2), ("multipolar-fixed-agg", 2), ("multipolar-no-aux-state", 2),
+        ("a2t", 2)}
+    assert len(list(runs.glob(f"{env}-multipolar-k2-*/theta_agg.json"))) == 1
+
+
+def test_sweep_plans_source_sets_and_resumes(tiny_zoo, tmp_path):
+    args = ["sweep", "--instances", str(tiny_zoo["cartpole"]), "--targets", "4,5", "--methods", "mlp,rpl,multipolar",
+            "--k", "2", "--source-sets", "2", "--seeds", "1", "--zoo", str(tiny_zoo["zoo"]), "--runs",
+            str(tmp_path / "runs"), "--timesteps", "256", "--set", "n_envs=2", "--set", "batch_size=64"]
+    plan = run_cli(*args, "--dry-run", check=True).stdout.splitlines()
+    # per target: one mlp, multipolar on each of 2 source sets, rpl on each set's first source
+    # (an rpl run repeated by two sets with the same first source is planned once)
+    kinds = [line.split("-")[1] for line in plan]
+    assert kinds.count("mlp") == 2 and kinds.count("multipolar") == 4 and 2 <= kinds.count("rpl") <= 4
+    assert plan == run_cli(*args, "--dry-run", check=True).stdout.splitlines()  # seeded draws
+    for line in plan:
+        name, srcs = line.split("\t")
+        if "-multipolar-" in name:
+            ids = srcs.split(",")
+            assert len(ids) == 2 and len(set(ids)) == 2
+            assert all(i in tiny_zoo["sources"] for i in ids)  # acrobot's source is not drawn
+    assert not (tmp_path / "runs").exists()
+    first = run_cli(*args, "-j", "2")
+    assert first.returncode == 0, first.stderr
+    assert len([p for p in (tmp_path / "runs").iterdir() if p.is_dir()]) == len(plan)
+    again = run_cli(*args)
+    assert again.stderr.count("already complete") == len(plan)
+    assert_user_error(run_cli(*args[:-4], "--k", "9"), "eligible")
