@@ -210,7 +210,7 @@ def zoo_list(
         return
     t = Table(title=f"zoo {z.root} ({len(rows)} sources)")
     for c in ("id", "env", "instance", "seed", "algo", "timesteps", "final return"):
-        t.add_column(c)
+        t.add_column(c, no_wrap=c in ("id", "env"))
     for r in rows:
         t.add_row(r["id"], r["env"], str(r["instance_id"]), str(r["seed"]), r["algorithm"],
                   f"{r['timesteps']:,}", _fmt(r["final_return"]))
@@ -230,6 +230,57 @@ def zoo_show(
 
     entry = Zoo(zoo).load(entry_id)
     print(describe(entry.meta))
+
+
+@zoo_app.command("evaluate")
+def zoo_evaluate(
+    entry_ids: Annotated[str, typer.Argument(help="Zoo id(s): a or a,b,c.")],
+    zoo: ZooOpt = None,
+    episodes: Annotated[int, typer.Option("--episodes", help="Episodes per policy.")] = 10,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the first episode.")] = 0,
+    instances_file: Annotated[Optional[Path], typer.Option("--instances", help="Evaluate on this file's --target "
+                                                           "instead of the source's own instance.")] = None,
+    target: Annotated[Optional[int], typer.Option("--target", help="Instance id in --instances.")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """Deterministic returns of sources in their own instance (or a target's), beside a random policy.
+
+    Example: multipolar zoo evaluate cartpole-i0-s1,cartpole-i1-s1 --episodes 10
+    """
+    from multipolar_cli import instances
+    from multipolar_cli.envs import get_family
+    from multipolar_cli.errors import UserError
+    from multipolar_cli.evaluate import compare
+    from multipolar_cli.zoo import Zoo
+
+    if episodes < 1:
+        raise UserError("--episodes must be at least 1")
+    if (instances_file is None) != (target is None):
+        raise UserError("--instances and --target go together")
+    z = Zoo(zoo)
+    entries = [z.load(i) for i in parse_names(entry_ids, "zoo ids")]
+    inst = instances.read(instances_file).get(target) if instances_file is not None else None
+    rows = []
+    for e in entries:
+        family = get_family(e.meta.family)
+        if inst is not None and instances.read(instances_file).family != family.name:
+            raise UserError(f"source {e.meta.id} is from env {family.name}, the instances file is not")
+        params = inst.params if inst is not None else e.meta.instance.params
+        res = compare(family, params, e.actor, episodes, seed)
+        rows.append({"id": e.meta.id, "env": family.name, "evaluated_on": "own instance" if inst is None
+                     else f"instance {inst.id}", **{f"{k}_{m}": v[m] for k, v in res.items() for m in ("mean", "std")},
+                     "episodes": episodes})
+    if as_json:
+        print(json.dumps(rows, indent=2))
+        return
+    t = Table(title=f"returns over {episodes} episodes (seeds {seed}..{seed + episodes - 1}): "
+                    "the source acting deterministically, and uniformly random actions")
+    for c in ("id", "on", "source", "random policy"):
+        t.add_column(c, no_wrap=c == "id")
+    for r in rows:
+        t.add_row(r["id"], r["evaluated_on"], f"{r['source_mean']:.1f} ± {r['source_std']:.1f}",
+                  f"{r['random_mean']:.1f} ± {r['random_std']:.1f}")
+    out.print(t)
 
 
 @app.command("transfer")

@@ -290,3 +290,17 @@ def test_sweep_plans_source_sets_and_resumes(tiny_zoo, tmp_path):
     again = run_cli(*args)
     assert again.stderr.count("already complete") == len(plan)
     assert_user_error(run_cli(*args[:-4], "--k", "9"), "eligible")
+
+
+def test_zoo_evaluate_against_random(tiny_zoo):
+    rows = json.loads(run_cli("zoo", "evaluate", "cartpole-i0-s1", "--zoo", str(tiny_zoo["zoo"]), "--episodes", "3",
+                              "--json", check=True).stdout)
+    (r,) = rows
+    assert r["evaluated_on"] == "own instance" and r["episodes"] == 3
+    assert r["random_mean"] > 0 and r["source_mean"] > 0
+    on_target = json.loads(run_cli("zoo", "evaluate", "cartpole-i0-s1", "--zoo", str(tiny_zoo["zoo"]), "--episodes",
+                                   "2", "--instances", str(tiny_zoo["cartpole"]), "--target", "5", "--json",
+                                   check=True).stdout)
+    assert on_target[0]["evaluated_on"] == "instance 5"
+    assert_user_error(run_cli("zoo", "evaluate", "cartpole-i0-s1", "--zoo", str(tiny_zoo["zoo"]), "--target", "5"),
+                      "go together")
