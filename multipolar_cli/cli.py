@@ -232,6 +232,25 @@ def zoo_show(
     print(describe(entry.meta))
 
 
+@zoo_app.command("import")
+def zoo_import(
+    files: Annotated[list[Path], typer.Argument(help="Zoo entry files (.safetensors) to add.")],
+    zoo: ZooOpt = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace existing entries.")] = False,
+) -> None:
+    """Add source files from elsewhere after a full integrity check (never executes their content).
+
+    Example: multipolar zoo import ~/Downloads/hopper-i3-s1.safetensors --zoo myzoo
+    """
+    from multipolar_cli.zoo import Zoo, import_entry, load_source
+
+    z = Zoo(zoo)
+    for f in files:  # check every file before copying any
+        load_source(f)
+    for f in files:
+        err.print(f"imported {import_entry(f, z.root, overwrite)}")
+
+
 @zoo_app.command("evaluate")
 def zoo_evaluate(
     entry_ids: Annotated[str, typer.Argument(help="Zoo id(s): a or a,b,c.")],

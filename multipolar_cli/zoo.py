@@ -254,6 +254,17 @@ class Zoo:
         return [m for m in metas if family is None or m.family == family]
 
 
+def import_entry(path: str | Path, zoo_dir: str | Path, overwrite: bool = False) -> Path:
+    """Validate a zoo file from anywhere (full check: header, metadata, hash, shapes), then copy it in."""
+    entry = load_source(path)  # raises UserError on anything wrong, before touching the zoo
+    dest = Path(zoo_dir) / f"{entry.meta.id}.safetensors"
+    if dest.exists() and not overwrite:
+        raise UserError(f"zoo entry {entry.meta.id} already exists in {zoo_dir} (pass --overwrite to replace it)")
+    data = Path(path).read_bytes()
+    atomic_write(dest, lambda p: p.write_bytes(data))
+    return dest
+
+
 def summary(meta: SourceMeta) -> dict[str, Any]:
     return {
         "id": meta.id,

@@ -304,3 +304,15 @@ def test_zoo_evaluate_against_random(tiny_zoo):
     assert on_target[0]["evaluated_on"] == "instance 5"
     assert_user_error(run_cli("zoo", "evaluate", "cartpole-i0-s1", "--zoo", str(tiny_zoo["zoo"]), "--target", "5"),
                       "go together")
+
+
+def test_zoo_import_checks_before_copying(tiny_zoo, tmp_path):
+    good = tiny_zoo["zoo"] / "cartpole-i0-s1.safetensors"
+    bad = tmp_path / "cartpole-i9-s9.safetensors"
+    bad.write_bytes(good.read_bytes()[:-50])
+    dest = tmp_path / "mine"
+    assert_user_error(run_cli("zoo", "import", str(good), str(bad), "--zoo", str(dest)), "not a readable")
+    assert not dest.exists()  # nothing copied when one file is bad
+    run_cli("zoo", "import", str(good), "--zoo", str(dest), check=True)
+    assert (dest / "cartpole-i0-s1.safetensors").read_bytes() == good.read_bytes()
+    assert_user_error(run_cli("zoo", "import", str(good), "--zoo", str(dest)), "already exists")
