@@ -39,6 +39,12 @@ class EpisodeLog(BaseCallback):
         lines += [f"{t},{e},{r!r},{l}" for t, e, r, l in self.rows]
         return "\n".join(lines) + "\n"
 
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The same columns as arrays (what episodes.safetensors holds)."""
+        rows = np.asarray(self.rows, dtype=np.float64).reshape(-1, 4)
+        return {"timestep": rows[:, 0].astype(np.int64), "env": rows[:, 1].astype(np.int32),
+                "return": rows[:, 2].copy(), "length": rows[:, 3].astype(np.int64)}
+
 
 class Progress(BaseCallback):
     """Calls `report(steps, recent mean return)` at most every `interval` seconds, and at the end."""

@@ -463,7 +463,12 @@ def report(
         raise UserError("--resamples must be at least 100")
     if not 0 < confidence < 1:
         raise UserError("--confidence must be between 0 and 1")
-    rows = rep.summarize(rep.load_runs(runs), budgets, resamples, confidence, seed)
+    unreadable: list[str] = []
+    loaded = rep.load_runs(runs, unreadable)
+    if unreadable:
+        err.print(f"warning: skipped {len(unreadable)} unreadable run folder(s), e.g. {unreadable[0]}",
+                  markup=False, highlight=False)
+    rows = rep.summarize(loaded, budgets, resamples, confidence, seed)
     if fmt == "json":
         sys.stdout.write(rep.to_json(rows))
     elif fmt == "csv":

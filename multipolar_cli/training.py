@@ -301,7 +301,7 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
             snaps = Snapshots(lambda: theta_agg(transfer_head(model)), cfg.timesteps // job.snapshots)
             extra.append(snaps)
         episodes = _learn(model, cfg.timesteps, report, extra)
-        atomic_write_text(work / "episodes.csv", episodes.csv())
+        write_episodes(work, episodes, config)
         if snaps is not None:
             atomic_write_json(work / "theta_agg.json", {
                 "timesteps": snaps.timesteps, "theta_agg": [v.tolist() for v in snaps.values]})
@@ -320,6 +320,18 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
         shutil.rmtree(final_dir)
     work.rename(final_dir)
     return {"name": job.name, "path": str(final_dir), "final_return": status["final_return"]}
+
+
+RUN_KEYS = ("name", "env", "method", "k", "seed")
+
+
+def write_episodes(run_dir: Path, episodes: EpisodeLog, config: dict) -> None:
+    """episodes.csv for people and spreadsheets; the same columns as episodes.safetensors, whose
+    metadata also carries the run's grouping keys, so `report` reads one small binary file per run."""
+    atomic_write_text(run_dir / "episodes.csv", episodes.csv())
+    meta = {"multipolar": json.dumps({"format": "multipolar.episodes", "format_version": 1,
+                                      **{k: config[k] for k in RUN_KEYS}, "target": config["target"]["id"]})}
+    atomic_write(run_dir / "episodes.safetensors", lambda p: save_file(episodes.arrays(), str(p), metadata=meta))
 
 
 def completed_run(run_dir: Path) -> dict | None:

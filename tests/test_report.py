@@ -25,7 +25,7 @@ def test_bootstrap_is_scipys_pivotal_interval(rng):
     x = rng.normal(50, 10, size=30)
     m, lo, hi = bootstrap_ci(x, n_resamples=10_000, seed=3)
     ref = stats.bootstrap((x,), np.mean, n_resamples=10_000, method="basic", confidence_level=0.95,
-                          rng=np.random.default_rng(3))
+                          batch=1_000_000 // x.size, rng=np.random.default_rng(3))
     assert m == pytest.approx(x.mean())
     assert (lo, hi) == pytest.approx((ref.confidence_interval.low, ref.confidence_interval.high))
     # pivotal: [2m - q(0.975), 2m - q(0.025)] of the bootstrap distribution of the mean
@@ -76,6 +76,42 @@ def test_summarize_groups_by_env_method_k(rng):
     assert to_csv(rows).splitlines()[0] == "env,method,K,at,mean,lo,hi,n_runs"
     md = to_markdown(rows)
     assert "multipolar (K=4)" in md and "| 50,000 | 100,000 |" in md
+
+
+def _write_run(root, name, rows, method="multipolar", k=4):
+    from multipolar_cli.callbacks import EpisodeLog
+    from multipolar_cli.training import write_episodes
+
+    d = root / name
+    d.mkdir(parents=True)
+    cfg = {"name": name, "env": "cartpole", "method": method, "k": k, "seed": 1, "target": {"id": 3}}
+    (d / "config.json").write_text(json.dumps(cfg))
+    log = EpisodeLog()
+    log.rows = rows
+    write_episodes(d, log, cfg)
+    return d
+
+
+def test_binary_and_csv_episode_logs_agree(tmp_path):
+    rows = [(8, 0, 10.5, 10), (16, 3, 12.25, 12), (24, 1, -3.0, 20)]
+    d = _write_run(tmp_path / "a", "run-a", rows)
+    (binary,) = load_runs(tmp_path / "a")
+    (d / "episodes.safetensors").unlink()  # a run folder from another tool: CSV only
+    (text,) = load_runs(tmp_path / "a")
+    for run in (binary, text):
+        assert (run.name, run.env, run.method, run.k, run.seed, run.target) == ("run-a", "cartpole", "multipolar", 4, 1, 3)
+        np.testing.assert_array_equal(run.timesteps, [8, 16, 24])
+        np.testing.assert_array_equal(run.returns, [10.5, 12.25, -3.0])
+
+
+def test_unreadable_runs_are_reported_not_hidden(tmp_path):
+    _write_run(tmp_path, "good", [(8, 0, 1.0, 8)])
+    bad = _write_run(tmp_path, "bad", [(8, 0, 1.0, 8)])
+    (bad / "episodes.safetensors").write_bytes(b"junk")
+    unreadable: list[str] = []
+    runs = load_runs(tmp_path, unreadable)
+    assert [r.name for r in runs] == ["good"]
+    assert len(unreadable) == 1 and "bad" in unreadable[0]
 
 
 def test_load_runs_errors(tmp_path):
