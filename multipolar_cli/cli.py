@@ -438,6 +438,42 @@ def _print_runs(outcomes, budget: int) -> None:
     out.print(t)
 
 
+@app.command("evaluate")
+def evaluate(
+    run_dirs: Annotated[list[Path], typer.Argument(help="Finished run folders.")],
+    episodes: Annotated[int, typer.Option("--episodes", help="Episodes per run.")] = 10,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the first episode.")] = 0,
+    zoo: Annotated[Optional[Path], typer.Option("--zoo", help="Zoo holding the sources (default: the "
+                                                "one the run was trained with).")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """Deterministic returns of trained targets in their own instance (policy.safetensors + sources).
+
+    Example: multipolar evaluate runs/quickstart/cartpole-multipolar-k4-i8-s1-* --episodes 10
+    """
+    from multipolar_cli.errors import UserError
+    from multipolar_cli.evaluate import episode_returns
+    from multipolar_cli.target import load_target
+
+    if episodes < 1:
+        raise UserError("--episodes must be at least 1")
+    targets = [(d, load_target(d, zoo)) for d in run_dirs]  # every folder checked before any episode runs
+    rows = []
+    for d, target in targets:
+        r = episode_returns(target.family, target.params, target.act, episodes, seed)
+        rows.append({"run": d.name, "env": target.family.name, "method": target.config["method"],
+                     "mean": float(sum(r) / len(r)), "min": min(r), "max": max(r), "episodes": len(r)})
+    if as_json:
+        print(json.dumps(rows, indent=2))
+        return
+    t = Table(title=f"deterministic returns over {episodes} episodes (seeds {seed}..{seed + episodes - 1})")
+    for c in ("run", "mean", "min", "max"):
+        t.add_column(c, no_wrap=c == "run")
+    for r in rows:
+        t.add_row(r["run"], f"{r['mean']:.1f}", f"{r['min']:.1f}", f"{r['max']:.1f}")
+    out.print(t)
+
+
 @app.command("report")
 def report(
     runs: Annotated[Path, typer.Argument(help="Folder holding run folders (searched recursively).")],

@@ -180,18 +180,21 @@ class SourceActions(VecEnvWrapper):
     """
 
     def __init__(self, venv: VecEnv, bank: SourceBank):
-        obs_space = venv.observation_space
+        super().__init__(venv, observation_space=self.spaces(venv.observation_space, venv.action_space, bank))
+        self.bank = bank
+
+    @staticmethod
+    def spaces(obs_space: spaces.Space, act: spaces.Space, bank: SourceBank) -> spaces.Dict:
+        """The augmented observation space {"obs": s_t, "sources": A_t} for this env and bank."""
         if not isinstance(obs_space, spaces.Box) or obs_space.shape != (bank.obs_dim,):
             raise ValueError(f"sources take {bank.obs_dim} observations, the env gives {obs_space}")
-        act = venv.action_space
         if bank.discrete:
             low, high = 0.0, 1.0
         else:
             low = np.broadcast_to(act.low.astype(np.float32), (bank.n_sources, bank.action_dim))
             high = np.broadcast_to(act.high.astype(np.float32), (bank.n_sources, bank.action_dim))
         sources_space = spaces.Box(low, high, (bank.n_sources, bank.action_dim), np.float32)
-        super().__init__(venv, observation_space=spaces.Dict({"obs": obs_space, "sources": sources_space}))
-        self.bank = bank
+        return spaces.Dict({"obs": obs_space, "sources": sources_space})
 
     def reset(self):
         obs = self.venv.reset()

@@ -347,11 +347,14 @@ def save_target_policy(path: Path, model: BaseAlgorithm, config: dict) -> None:
     """The trained target as safetensors: policy weights, its observation statistics, its config."""
     tensors = {f"policy.{k}": v.detach().cpu().contiguous().numpy() for k, v in model.policy.state_dict().items()}
     norm = find_vecnormalize(model.get_env())
+    obs_norm = None
     if norm is not None and norm.norm_obs:
         rms = norm.obs_rms["obs"] if isinstance(norm.obs_rms, dict) else norm.obs_rms
         tensors["obs_norm.mean"] = rms.mean.astype(np.float64)
         tensors["obs_norm.var"] = rms.var.astype(np.float64)
-    meta = {"multipolar": json.dumps({"format": "multipolar.target", "format_version": 1, **config})}
+        obs_norm = {"clip": float(norm.clip_obs), "epsilon": float(norm.epsilon)}
+    meta = {"multipolar": json.dumps({"format": "multipolar.target", "format_version": 1, **config,
+                                      "obs_norm": obs_norm})}
     atomic_write(path, lambda p: save_file(tensors, str(p), metadata=meta))
 
 

@@ -1,0 +1,106 @@
+"""A trained target, loaded from its run folder and ready to act on raw observations.
+
+    from multipolar_cli.target import load_target
+    target = load_target("runs/cartpole-multipolar-k4-i8-s1-1234abcd")
+    action = target.act(obs)              # deterministic; obs as the env returns it
+
+The policy's weights come from `policy.safetensors` (no pickle); its sources are loaded from the zoo
+by id and must match the content hashes recorded at training time.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch as th
+from safetensors import safe_open
+from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
+from stable_baselines3.sac.policies import SACPolicy
+
+from multipolar_cli.config import ACTIVATIONS, resolve
+from multipolar_cli.envs import EnvFamily, get_family
+from multipolar_cli.errors import UserError
+from multipolar_cli.policies import MultipolarPolicy, MultipolarSACPolicy
+from multipolar_cli.sources import SourceActions, SourceBank
+from multipolar_cli.zoo import Zoo
+
+
+@dataclass
+class Target:
+    family: EnvFamily
+    config: dict[str, Any]
+    policy: BasePolicy
+    bank: SourceBank | None
+    obs_mean: np.ndarray | None
+    obs_var: np.ndarray | None
+    obs_clip: float = 10.0
+    obs_epsilon: float = 1e-8
+
+    @property
+    def params(self) -> dict[str, float]:
+        return self.config["target"]["params"]
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Deterministic action(s) for raw observation(s) of shape (obs_dim,) or (N, obs_dim)."""
+        raw = np.asarray(obs, dtype=np.float32)
+        single = raw.ndim == 1
+        raw = raw.reshape(1, -1) if single else raw
+        x = raw
+        if self.obs_mean is not None:  # the target's own statistics (VecNormalize's arithmetic)
+            x = np.clip((raw - self.obs_mean) / np.sqrt(self.obs_var + self.obs_epsilon),
+                        -self.obs_clip, self.obs_clip).astype(np.float32)
+        policy_obs = x if self.bank is None else {"obs": x, "sources": self.bank(raw)}
+        with th.no_grad():
+            action, _ = self.policy.predict(policy_obs, deterministic=True)
+        return action[0] if single else action
+
+
+def load_target(run_dir: str | Path, zoo: str | Path | None = None) -> Target:
+    run_dir = Path(run_dir)
+    path = run_dir / "policy.safetensors"
+    if not path.is_file():
+        raise UserError(f"{run_dir} holds no policy.safetensors (not a finished run folder)")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = json.loads((f.metadata() or {})["multipolar"])
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except Exception as e:  # noqa: BLE001 - any unreadable file is the same user-facing problem
+        raise UserError(f"{path} is not a readable target policy ({str(e).splitlines()[0] if str(e) else e})") from None
+    if meta.get("format") != "multipolar.target":
+        raise UserError(f"{path} is not a multipolar target policy")
+    family = get_family(meta["env"])
+    cfg = resolve(family, meta["hyperparameters"])
+    method = meta["method"]
+    bank = None
+    env = family.make(meta["target"]["params"])
+    obs_space, act_space = env.observation_space, env.action_space
+    env.close()
+    if method != "mlp":
+        z = Zoo(zoo if zoo is not None else meta["zoo"])
+        entries = [z.load(s["id"]) for s in meta["sources"]]
+        for e, s in zip(entries, meta["sources"]):
+            if e.meta.content_hash != s["content_hash"]:
+                raise UserError(f"source {e.meta.id} in {z.root} is not the one this target was trained with")
+        bank = SourceBank([e.actor for e in entries])
+        obs_space = SourceActions.spaces(obs_space, act_space, bank)
+    kwargs: dict[str, Any] = {"net_arch": list(cfg.net_arch), "activation_fn": ACTIVATIONS[cfg.activation]}
+    if method != "mlp":
+        kwargs["method"] = method
+    if cfg.algorithm == "ppo":
+        cls = MultipolarPolicy if method != "mlp" else ActorCriticPolicy
+    else:
+        cls = MultipolarSACPolicy if method != "mlp" else SACPolicy
+    policy = cls(obs_space, act_space, lambda _: 0.0, **kwargs)
+    state = {k.removeprefix("policy."): v for k, v in tensors.items() if k.startswith("policy.")}
+    policy.load_state_dict(state)
+    policy.set_training_mode(False)
+    norm = meta.get("obs_norm") or {}
+    mean = tensors.get("obs_norm.mean")
+    return Target(family=family, config=meta, policy=policy, bank=bank,
+                  obs_mean=None if mean is None else mean.numpy(),
+                  obs_var=None if mean is None else tensors["obs_norm.var"].numpy(),
+                  obs_clip=norm.get("clip", 10.0), obs_epsilon=norm.get("epsilon", 1e-8))

@@ -1,0 +1,92 @@
+"""A finished run's policy.safetensors reloads into a target that acts exactly as the trained model."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from multipolar_cli import training
+from multipolar_cli.config import resolve
+from multipolar_cli.envs import get_family
+from multipolar_cli.errors import UserError
+from multipolar_cli.instances import Instance
+from multipolar_cli.sources import SourceBank
+from multipolar_cli.target import load_target
+from multipolar_cli.zoo import Zoo, save_source
+from tests.conftest import run_cli
+from tests.test_sources_zoo import meta_for, random_actor
+
+CASES = [
+    ("cartpole", "multipolar", {"n_envs": 2, "n_steps": 32, "batch_size": 64}, 256),
+    ("acrobot", "a2t", {"n_envs": 2, "n_steps": 64, "batch_size": 64}, 256),  # VecNormalize statistics
+    ("lunarlander", "multipolar", {"learning_starts": 20}, 80),  # SAC
+    ("cartpole", "mlp", {"n_envs": 2, "n_steps": 32, "batch_size": 64}, 128),
+]
+
+
+@pytest.mark.parametrize("env,method,overrides,steps", CASES)
+def test_reloaded_target_acts_as_the_trained_model(tmp_path, rng, monkeypatch, env, method, overrides, steps):
+    family = get_family(env)
+    params = {p.name: p.low + 0.3 * (p.high - p.low) for p in family.params}
+    probe = family.make(params)
+    obs_dim = probe.observation_space.shape[0]
+    d = 2 if env == "lunarlander" else probe.action_space.n
+    output = "tanh" if env == "lunarlander" else "argmax"
+    zoo = tmp_path / "zoo"
+    cfg = resolve(family, overrides, steps)
+    ids = []
+    for i in range(2):
+        actor = random_actor(rng, obs_dim=obs_dim, d=d, output=output, norm=env != "lunarlander")
+        meta = meta_for(family, {p.name: p.low for p in family.params}, cfg, entry_id=f"src-{i}")
+        meta["algorithm"] = family.algorithm
+        save_source(zoo, actor, meta)
+        ids.append(f"src-{i}")
+    z = Zoo(zoo)
+    entries = [z.load(i) for i in ids]
+    job = training.make_transfer_job(family, Instance(id=5, params=params), method, 3, cfg, entries, z, tmp_path / "runs")
+    captured = {}
+    original = training.save_target_policy
+
+    def capture(path, model, config):
+        captured["model"] = model
+        original(path, model, config)
+
+    monkeypatch.setattr(training, "save_target_policy", capture)
+    result = training.run_transfer(job, lambda *a: None)
+    target = load_target(result["path"])
+    model = captured["model"]
+    raw = np.stack([probe.reset(seed=s)[0] for s in range(64)]).astype(np.float32)
+    raw += rng.normal(scale=0.2, size=raw.shape).astype(np.float32)
+    norm = training.find_vecnormalize(model.get_env())
+    if method == "mlp":
+        x = norm.normalize_obs(raw) if norm is not None else raw
+    else:
+        x = {"obs": raw, "sources": SourceBank([e.actor for e in entries])(raw)}
+        x = norm.normalize_obs(x) if norm is not None else x
+    expected = model.predict(x, deterministic=True)[0]
+    np.testing.assert_allclose(target.act(raw), expected, atol=1e-6)
+    assert np.allclose(target.act(raw[0]), expected[0], atol=1e-6)  # a single observation too
+
+    # the CLI evaluates it in its own instance
+    rows = json.loads(run_cli("evaluate", result["path"], "--episodes", "2", "--json", check=True).stdout)
+    assert rows[0]["method"] == method and rows[0]["episodes"] == 2
+
+
+def test_changed_source_is_refused(tmp_path, rng):
+    family = get_family("cartpole")
+    params = {p.name: p.low + 0.3 * (p.high - p.low) for p in family.params}
+    cfg = resolve(family, {"n_envs": 2, "n_steps": 32, "batch_size": 64}, 64)
+    zoo = tmp_path / "zoo"
+    save_source(zoo, random_actor(rng), meta_for(family, {p.name: p.low for p in family.params}, cfg, entry_id="s"))
+    z = Zoo(zoo)
+    job = training.make_transfer_job(family, Instance(id=5, params=params), "rpl", 1, cfg, [z.load("s")], z,
+                                     tmp_path / "runs")
+    path = training.run_transfer(job, lambda *a: None)["path"]
+    save_source(zoo, random_actor(rng), meta_for(family, {p.name: p.low for p in family.params}, cfg, entry_id="s"),
+                overwrite=True)
+    with pytest.raises(UserError, match="not the one this target was trained with"):
+        load_target(path)
+    with pytest.raises(UserError, match="no policy.safetensors"):
+        load_target(tmp_path)
