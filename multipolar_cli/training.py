@@ -8,7 +8,7 @@ import platform
 import shutil
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -29,7 +29,7 @@ from multipolar_cli.config import ACTIVATIONS, TrainConfig, resolve
 from multipolar_cli.envs import EnvFamily, get_family
 from multipolar_cli.errors import UserError
 from multipolar_cli.fileio import atomic_write, atomic_write_json, atomic_write_text
-from multipolar_cli.heads import METHODS, theta_agg
+from multipolar_cli.heads import theta_agg
 from multipolar_cli.instances import Instance, same_dynamics
 from multipolar_cli.policies import MultipolarPolicy, MultipolarSACPolicy
 from multipolar_cli.sources import SourceActions, SourceActor, SourceBank

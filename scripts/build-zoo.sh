@@ -5,7 +5,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 M=${MULTIPOLAR:-multipolar}
 families=("$@")
-[ ${#families[@]} -gt 0 ] || families=(cartpole acrobot)
+[ ${#families[@]} -gt 0 ] || families=(cartpole acrobot lunarlander hopper ant pendulum-swingup)
 for f in "${families[@]}"; do
   case "$f" in
     cartpole)
@@ -14,6 +14,18 @@ for f in "${families[@]}"; do
     acrobot)
       $M sample-envs acrobot -n 16 --seed 0 -o zoo/instances/acrobot.json
       $M train-source --instances zoo/instances/acrobot.json --ids 0-7 --seeds 1 --timesteps 200000 --zoo zoo -j 2 --overwrite ;;
+    lunarlander)  # SAC at ~150 steps/s: 200K of the paper's 500K steps (recorded in each entry's metadata)
+      $M sample-envs lunarlander -n 8 --seed 0 -o zoo/instances/lunarlander.json
+      $M train-source --instances zoo/instances/lunarlander.json --ids 0-3 --seeds 1 --timesteps 200000 --zoo zoo -j 2 --overwrite ;;
+    hopper)  # PPO at ~1,400 steps/s: 1M of the paper's 2M steps (recorded in each entry's metadata)
+      $M sample-envs hopper -n 8 --seed 0 -o zoo/instances/hopper.json
+      $M train-source --instances zoo/instances/hopper.json --ids 0-3 --seeds 1 --timesteps 1000000 --zoo zoo -j 2 --overwrite ;;
+    ant)  # PPO at ~850 steps/s: 1M of the paper's 2M steps
+      $M sample-envs ant -n 8 --seed 0 -o zoo/instances/ant.json
+      $M train-source --instances zoo/instances/ant.json --ids 0-3 --seeds 1 --timesteps 1000000 --zoo zoo -j 2 --overwrite ;;
+    pendulum-swingup)  # the paper's 2M PPO steps
+      $M sample-envs pendulum-swingup -n 8 --seed 0 -o zoo/instances/pendulum-swingup.json
+      $M train-source --instances zoo/instances/pendulum-swingup.json --ids 0-3 --seeds 1 --timesteps 2000000 --zoo zoo -j 2 --overwrite ;;
     *) echo "unknown family $f" >&2; exit 2 ;;
   esac
 done

@@ -5,15 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch as th
-from stable_baselines3 import PPO, SAC
+from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from multipolar_cli.config import resolve
 from multipolar_cli.envs import get_family
 from multipolar_cli.heads import TANH_EPS, MultipolarHead
-from multipolar_cli.policies import MultipolarSACPolicy
-from multipolar_cli.sources import SourceActions, SourceBank
+from multipolar_cli.sources import SourceBank
 from multipolar_cli.training import build_model, deterministic_actor, make_venv
 from multipolar_cli.zoo import load_source, save_source
 from tests.test_sources_zoo import meta_for, random_actor

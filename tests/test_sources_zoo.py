@@ -7,7 +7,6 @@ import struct
 
 import numpy as np
 import pytest
-import torch as th
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv
 
