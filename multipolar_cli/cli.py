@@ -482,10 +482,12 @@ def report(
     resamples: Annotated[int, typer.Option("--resamples", help="Bootstrap resamples.")] = 10_000,
     confidence: Annotated[float, typer.Option("--confidence", help="Confidence level.")] = 0.95,
     seed: Annotated[int, typer.Option("--seed", help="Bootstrap seed.")] = 0,
+    plot: Annotated[Optional[Path], typer.Option("--plot", help="Also save learning curves (mean ± 1 s.e., "
+                                                 "the paper's Figure 3) to this image file.")] = None,
 ) -> None:
     """Mean training return per env x method x K with 95% pivotal bootstrap CIs (the paper's Table 7).
 
-    Example: multipolar report runs --at 50000,100000 --format markdown
+    Example: multipolar report runs --at 50000,100000 --format markdown --plot curves.png
     """
     from multipolar_cli import report as rep
     from multipolar_cli.errors import UserError
@@ -505,6 +507,12 @@ def report(
         err.print(f"warning: skipped {len(unreadable)} unreadable run folder(s), e.g. {unreadable[0]}",
                   markup=False, highlight=False)
     rows = rep.summarize(loaded, budgets, resamples, confidence, seed)
+    if plot is not None:
+        if plot.suffix.lower() not in (".png", ".pdf", ".svg"):
+            raise UserError(f"--plot {plot}: use a .png, .pdf or .svg file name")
+        from multipolar_cli.plots import plot_learning_curves
+
+        err.print(f"learning curves saved to {plot_learning_curves(loaded, plot)}")
     if fmt == "json":
         sys.stdout.write(rep.to_json(rows))
     elif fmt == "csv":

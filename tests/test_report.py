@@ -121,3 +121,26 @@ def test_load_runs_errors(tmp_path):
     (tmp_path / "x.partial" / "config.json").write_text("{}")
     with pytest.raises(UserError, match="no finished runs"):
         load_runs(tmp_path)
+
+
+def test_learning_curves_bin_means_and_standard_errors():
+    from multipolar_cli.plots import binned_returns, learning_curves
+
+    a = Run("a", "cartpole", "mlp", 0, 1, 1, np.array([10.0, 20.0, 60.0]), np.array([1.0, 3.0, 10.0]))
+    b = Run("b", "cartpole", "mlp", 0, 2, 1, np.array([30.0, 90.0]), np.array([5.0, 20.0]))
+    edges = np.array([0.0, 50.0, 100.0])
+    np.testing.assert_allclose(binned_returns(a, edges), [2.0, 10.0])
+    np.testing.assert_allclose(binned_returns(b, edges), [5.0, 20.0])
+    centres, curves = learning_curves([a, b], bins=2, max_steps=100)
+    np.testing.assert_allclose(centres, [25.0, 75.0])
+    mean, se, n = curves[("cartpole", "mlp", 0)]
+    np.testing.assert_allclose(mean, [3.5, 15.0])
+    np.testing.assert_allclose(se, [np.std([2, 5], ddof=1) / np.sqrt(2), np.std([10, 20], ddof=1) / np.sqrt(2)])
+    np.testing.assert_array_equal(n, [2, 2])
+
+
+def test_plot_is_written(tmp_path, rng):
+    from multipolar_cli.plots import plot_learning_curves
+
+    out = plot_learning_curves(synthetic_runs(rng, n=3), tmp_path / "curves.png")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
