@@ -20,10 +20,10 @@ import sys
 import time
 
 import numpy as np
-import torch as th
 
 from multipolar_cli.config import resolve
 from multipolar_cli.envs import get_family
+from multipolar_cli.runner import set_threads
 from multipolar_cli.sources import SourceActor, SourceBank
 from multipolar_cli.training import build_model, make_venv
 
@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=None, help="env steps per run (default per env)")
     ap.add_argument("--json", default=None, help="also write the results to this file")
     args = ap.parse_args(argv)
-    th.set_num_threads(1)
+    set_threads(1)  # torch and BLAS, as every `multipolar` run
     ks = [int(x) for x in args.k.split(",")]
     results = {"training": [], "inference": []}
     for env in args.envs.split(","):

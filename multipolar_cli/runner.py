@@ -44,11 +44,22 @@ def _progress(console: Console) -> Progress:
                     TimeElapsedColumn(), console=console, transient=False)
 
 
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
 def set_threads(n: int) -> None:
+    """n threads for torch and for NumPy's BLAS (the source bank), here and in child processes.
+
+    Small per-step matmuls gain nothing from a second thread, and two runs side by side (-j 2 on
+    2 cores) lose a lot when each also spawns BLAS threads (benchmarks/throughput.py).
+    """
     import torch
+    from threadpoolctl import threadpool_limits
 
     torch.set_num_threads(n)
-    os.environ["OMP_NUM_THREADS"] = str(n)
+    threadpool_limits(n)
+    for var in THREAD_VARS:
+        os.environ[var] = str(n)
 
 
 _QUEUE: Any = None
@@ -107,6 +118,8 @@ def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: C
                     console.print(traceback.format_exc(), style="dim")
                 _announce(console, outcomes[i])
         else:
+            for var in THREAD_VARS:  # children read these when their BLAS loads, before our initializer
+                os.environ[var] = str(threads)
             ctx = mp.get_context("spawn")
             q = ctx.Queue()
             stop = threading.Event()
