@@ -7,10 +7,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch as th
 
-th.set_num_threads(1)
-os.environ.setdefault("OMP_NUM_THREADS", "1")
+from multipolar_cli.runner import set_threads
+
+set_threads(1)  # as every run of the tool: one torch and one BLAS thread (also for CLI subprocesses)
 
 
 def run_cli(*args: str, cwd: Path | None = None, check: bool = False) -> subprocess.CompletedProcess:
