@@ -63,8 +63,8 @@ def test_transfer_and_report_end_to_end(tiny_zoo, tmp_path):
     dirs = sorted(p for p in runs.iterdir() if p.is_dir())
     assert len(dirs) == 4 and not any(p.name.endswith(".partial") for p in dirs)
     d = dirs[0]
-    assert {p.name for p in d.iterdir()} == {"config.json", "status.json", "episodes.csv", "theta_agg.json",
-                                             "policy.safetensors"}
+    assert {p.name for p in d.iterdir()} == {"config.json", "status.json", "episodes.csv", "episodes.safetensors",
+                                             "theta_agg.json", "policy.safetensors"}
     cfg = json.loads((d / "config.json").read_text())
     assert cfg["method"] == "multipolar" and cfg["k"] == 4 and len(cfg["sources"]) == 4
     assert json.loads((d / "status.json").read_text())["status"] == "done"
