@@ -86,10 +86,10 @@ class SourceMeta(BaseModel):
     family: str
     env_id: str
     instance: InstanceRef
-    algorithm: Literal["ppo", "sac"]
+    algorithm: Literal["ppo", "sac", "handmade"]  # "handmade": a controller written as an MLP, not trained
     hyperparameters: dict[str, Any]
     seed: int
-    timesteps: int = Field(gt=0)
+    timesteps: int = Field(ge=0)  # training steps (0 for a hand-made controller)
     final_return: float | None  # mean of the last 100 training episodes (paper, Figure 4); None if none ended
     n_train_episodes: int = Field(ge=0)
     architecture: Architecture

@@ -248,3 +248,18 @@ def test_source_actions_wrapper_augments_terminal_observations(rng):
             np.testing.assert_array_equal(term["sources"], bank(term["obs"][None])[0])
             return
     pytest.fail("no episode ended")
+
+
+def test_handmade_linear_controller_is_a_zoo_source(tmp_path):
+    """A controller with no hidden layer (a linear rule) saves, reloads and acts like its rule."""
+    gains = np.array([0.05, 0.1, 1.0, 0.5], dtype=np.float32)
+    ctrl = SourceActor([np.stack([-gains, gains])], [np.zeros(2, np.float32)], "tanh", "argmax")
+    family = get_family("cartpole")
+    cfg = resolve(family, {}, 1000)
+    params = {p.name: p.low for p in family.params}
+    meta = meta_for(family, params, cfg, entry_id="pd")
+    meta.update(algorithm="handmade", timesteps=0, hyperparameters={"gains": gains.tolist()})
+    entry = load_source(save_source(tmp_path, ctrl, meta))
+    assert entry.meta.architecture.hidden == [] and entry.meta.algorithm == "handmade"
+    obs = np.random.default_rng(1).normal(size=(500, 4))
+    np.testing.assert_array_equal(SourceBank([entry.actor])(obs)[:, 0].argmax(1), (obs @ gains > 0).astype(int))
