@@ -13,12 +13,20 @@ import numpy as np
 import torch as th
 from torch import nn
 
-TANH_EPS = 1e-6  # as SB3's TanhBijector: keeps atanh finite at the action bounds
+# An aggregate within 2 % of an action bound maps to atanh(0.98) = 2.3, not to atanh(1 - 1e-6) = 7.3:
+# at 7 SAC's Gaussian (std ~1 at the start) would sample only saturated actions in that dimension,
+# and tanh's gradient there is ~1e-6. Sources of SAC often sit at their bounds.
+PRE_TANH_LIMIT = 0.98
 
 
 def to_pre_tanh(x: th.Tensor) -> th.Tensor:
-    """An action in [-1, 1] as the pre-squash value whose tanh it is (clipped at the bounds)."""
-    return th.atanh(x.clamp(-1.0 + TANH_EPS, 1.0 - TANH_EPS))
+    """An action in [-1, 1] as the pre-squash value whose tanh it is, within ±PRE_TANH_LIMIT.
+
+    The clip passes gradients straight through, so theta_agg keeps learning where the aggregate
+    lies beyond the limit (or beyond the bounds, theta_agg being unconstrained).
+    """
+    clipped = x + (x.clamp(-PRE_TANH_LIMIT, PRE_TANH_LIMIT) - x).detach()
+    return th.atanh(clipped)
 
 
 def small_linear(n_in: int, n_out: int) -> nn.Linear:
@@ -53,8 +61,9 @@ class MultipolarHead(TransferHead):
     F_aux by a trainable state-independent vector (initialised to zeros).
 
     With `pre_tanh=True` (SAC) the aggregate, an action, is moved into pre-squash space:
-        F(s_t) = atanh(clip(F_agg(s_t), -1 + eps, 1 - eps)) + F_aux(s_t)
-    so tanh(F) = F_agg exactly while F_aux = 0: an untrained target acts as the mean of its sources.
+        F(s_t) = atanh(clip(F_agg(s_t), -0.98, 0.98)) + F_aux(s_t)
+    so tanh(F) = F_agg while F_aux = 0: an untrained target acts as the mean of its sources
+    (wherever that mean lies within 98 % of the action range).
     """
 
     def __init__(self, hidden_dim: int, n_sources: int, action_dim: int, pre_tanh: bool = False,

@@ -49,13 +49,25 @@ class SourceActor:
                 raise ValueError(f"layer {l} takes {w.shape[1]} inputs but layer {l - 1} gives {self.weights[l - 1].shape[0]}")
         if (self.obs_mean is None) != (self.obs_var is None):
             raise ValueError("obs_mean and obs_var come together")
-        if self.obs_mean is not None and self.obs_mean.shape != (self.obs_dim,):
-            raise ValueError(f"observation statistics of shape {self.obs_mean.shape} for {self.obs_dim} inputs")
+        if self.obs_mean is not None:
+            if self.obs_mean.shape != (self.obs_dim,) or self.obs_var.shape != (self.obs_dim,):
+                raise ValueError(f"observation statistics of shapes {self.obs_mean.shape} and {self.obs_var.shape} "
+                                 f"for {self.obs_dim} inputs")
+            if np.any(self.obs_var < 0):
+                raise ValueError("negative observation variance")
+        if not (self.obs_clip > 0 and self.obs_epsilon > 0):
+            raise ValueError("obs_clip and obs_epsilon must be positive")
         if self.output != "argmax":
             if self.action_low is None or self.action_high is None:
                 raise ValueError("box-action sources need action bounds")
             if self.action_low.shape != (self.action_dim,) or self.action_high.shape != (self.action_dim,):
                 raise ValueError("action bounds do not match the output layer")
+            if np.any(self.action_low > self.action_high):
+                raise ValueError("action bounds with low above high")
+        arrays = [*self.weights, *self.biases, *(a for a in (self.obs_mean, self.obs_var, self.action_low,
+                                                             self.action_high) if a is not None)]
+        if not all(np.all(np.isfinite(a)) for a in arrays):
+            raise ValueError("weights, statistics and bounds must be finite numbers")
 
     @property
     def obs_dim(self) -> int:
@@ -73,16 +85,10 @@ class SourceActor:
         """Sources with equal signatures are stacked into one batched forward."""
         return (tuple(w.shape for w in self.weights), self.activation, self.output)
 
-    def normalize(self, obs: np.ndarray) -> np.ndarray:
-        # Same arithmetic as SB3's VecNormalize (float64, divide by sqrt(var + eps), clip).
-        if self.obs_mean is None:
-            return obs.astype(np.float32)
-        x = (obs - self.obs_mean) / np.sqrt(self.obs_var + self.obs_epsilon)
-        return np.clip(x, -self.obs_clip, self.obs_clip).astype(np.float32)
 
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        """Reference (unbatched) evaluation: (N, obs_dim) raw observations -> (N, D) actions."""
-        return SourceBank([self])(obs)[:, 0, :]
+def normalize_obs(obs: np.ndarray, mean: np.ndarray, std: np.ndarray, clip: float | np.ndarray) -> np.ndarray:
+    """SB3 VecNormalize's arithmetic (float64, divided by std = sqrt(var + eps), clipped), as float32."""
+    return np.clip((obs - mean) / std, -clip, clip).astype(np.float32)
 
 
 class _StackedMLP:
@@ -125,8 +131,7 @@ class _StackedMLP:
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         """(N, obs_dim) raw observations -> (G, N, D) actions."""
         if self.normalized:  # each source sees the observation normalised with its own statistics
-            x = np.clip((obs[None] - self.mean) / self.std, -self.clip, self.clip).astype(np.float32)
-            h = np.matmul(x, self.weights[0])
+            h = np.matmul(normalize_obs(obs[None], self.mean, self.std, self.clip), self.weights[0])
         else:
             x = obs.astype(np.float32, copy=False)
             h = (x @ self.w1_joint).reshape(len(obs), self.n, self.hidden0).transpose(1, 0, 2)

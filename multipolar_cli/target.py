@@ -25,7 +25,7 @@ from multipolar_cli.config import ACTIVATIONS, resolve
 from multipolar_cli.envs import EnvFamily, get_family
 from multipolar_cli.errors import UserError
 from multipolar_cli.policies import MultipolarPolicy, MultipolarSACPolicy
-from multipolar_cli.sources import SourceActions, SourceBank
+from multipolar_cli.sources import SourceActions, SourceBank, normalize_obs
 from multipolar_cli.zoo import Zoo
 
 
@@ -50,9 +50,8 @@ class Target:
         single = raw.ndim == 1
         raw = raw.reshape(1, -1) if single else raw
         x = raw
-        if self.obs_mean is not None:  # the target's own statistics (VecNormalize's arithmetic)
-            x = np.clip((raw - self.obs_mean) / np.sqrt(self.obs_var + self.obs_epsilon),
-                        -self.obs_clip, self.obs_clip).astype(np.float32)
+        if self.obs_mean is not None:  # the target's own statistics
+            x = normalize_obs(raw, self.obs_mean, np.sqrt(self.obs_var + self.obs_epsilon), self.obs_clip)
         policy_obs = x if self.bank is None else {"obs": x, "sources": self.bank(raw)}
         with th.no_grad():
             action, _ = self.policy.predict(policy_obs, deterministic=True)

@@ -108,8 +108,14 @@ class ZooEntry:
     path: Path
 
 
-def content_hash(tensors: dict[str, np.ndarray]) -> str:
+BEHAVIOUR = ("architecture", "obs_norm", "observation_space", "action_space")  # metadata that changes actions
+
+
+def content_hash(tensors: dict[str, np.ndarray], meta: SourceMeta) -> str:
+    """sha256 over the arrays and every metadata field that changes the source's actions."""
     h = hashlib.sha256()
+    fields = meta.model_dump(mode="json", include=set(BEHAVIOUR))
+    h.update(json.dumps(fields, sort_keys=True).encode())
     for name in sorted(tensors):
         t = np.ascontiguousarray(tensors[name])
         h.update(f"{name}|{t.dtype.str}|{t.shape}|".encode())
@@ -137,9 +143,10 @@ def save_source(zoo_dir: str | Path, actor: SourceActor, meta: dict[str, Any], o
         "obs_norm": {"enabled": actor.obs_mean is not None, "clip": actor.obs_clip, "epsilon": actor.obs_epsilon},
         "tool_version": __version__,
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "content_hash": content_hash(tensors),
+        "content_hash": "sha256:" + "0" * 64,
     }
     validated = SourceMeta.model_validate(meta)
+    validated = validated.model_copy(update={"content_hash": content_hash(tensors, validated)})
     path = Path(zoo_dir) / f"{validated.id}.safetensors"
     if path.exists() and not overwrite:
         raise UserError(f"zoo entry {validated.id} already exists in {zoo_dir} (pass --overwrite to replace it)")
@@ -172,7 +179,7 @@ def load_source(path: str | Path) -> ZooEntry:
     if not path.is_file():
         raise UserError(f"zoo entry {path.stem}: {path} does not exist")
     meta, tensors = _read(path)
-    if content_hash(tensors) != meta.content_hash:
+    if content_hash(tensors, meta) != meta.content_hash:
         raise UserError(f"zoo entry {meta.id}: content hash mismatch, the file is corrupt")
     if meta.id != path.stem:
         raise UserError(f"zoo entry {path.stem}: file name does not match its id {meta.id!r}")

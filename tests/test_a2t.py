@@ -11,7 +11,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from multipolar_cli.config import resolve
 from multipolar_cli.envs import get_family
-from multipolar_cli.heads import A2THead
+from multipolar_cli.heads import PRE_TANH_LIMIT, A2THead
 from multipolar_cli.policies import MultipolarPolicy
 from multipolar_cli.sources import SourceActions, SourceBank
 from multipolar_cli.training import build_model, make_venv
@@ -66,8 +66,8 @@ def test_forced_attention_reproduces_that_source_continuous(rng, j):
     force_attention(sac, j)
     a01 = th.tanh(a)  # SAC: actions in [-1, 1]; tanh of the mean gives the source's action back
     x01 = (x[0], a01)
-    with th.no_grad():
-        assert th.allclose(th.tanh(sac(x01)), a01[:, j], atol=1e-5)
+    with th.no_grad():  # (up to the pre-tanh limit near the bounds)
+        assert th.allclose(th.tanh(sac(x01)), a01[:, j].clamp(-PRE_TANH_LIMIT, PRE_TANH_LIMIT), atol=1e-5)
 
 
 def test_forced_attention_reproduces_that_source_discrete(rng):

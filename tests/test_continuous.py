@@ -11,7 +11,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from multipolar_cli.config import resolve
 from multipolar_cli.envs import get_family
-from multipolar_cli.heads import TANH_EPS, MultipolarHead
+from multipolar_cli.heads import PRE_TANH_LIMIT, MultipolarHead
 from multipolar_cli.sources import SourceBank
 from multipolar_cli.training import build_model, deterministic_actor, make_venv
 from multipolar_cli.zoo import load_source, save_source
@@ -29,13 +29,15 @@ def test_pre_tanh_head_by_hand():
     # F_agg = mean([[0.2, -0.8], [0.3, 0.6]]) = [0.25, -0.1]; F = atanh(F_agg) + [1.0, 0]
     expected = th.atanh(th.tensor([[0.25, -0.1]])) + th.tensor([[1.0, 0.0]])
     assert th.allclose(head(x), expected, atol=1e-6)
-    # aggregates beyond the bounds are clipped before atanh, so F stays finite
+    # aggregates near or beyond the bounds are clipped before atanh: F stays moderate (SAC still
+    # explores there), and theta_agg keeps a gradient through the clip
     with th.no_grad():
         head.theta_agg.fill_(50.0)
-    with th.no_grad():
-        out = head(x)
-    assert th.isfinite(out).all()
-    assert float(out[0, 0]) == pytest.approx(float(th.atanh(th.tensor(1 - TANH_EPS))) + 1.0, rel=1e-4)
+    out = head(x)
+    assert float(out[0, 0]) == pytest.approx(float(np.arctanh(PRE_TANH_LIMIT)) + 1.0, rel=1e-5)
+    assert float(np.arctanh(PRE_TANH_LIMIT)) < 2.5
+    out.sum().backward()
+    assert th.all(head.theta_agg.grad != 0)
 
 
 def lander_setup(rng, k=3):
@@ -54,7 +56,12 @@ def test_untrained_sac_target_acts_as_the_mean_of_its_sources(rng):
         model.policy.actor.mu.aux.weight.zero_()  # F_aux exactly 0
     obs = venv.reset()
     action = model.predict(obs, deterministic=True)[0]
-    np.testing.assert_allclose(action, obs["sources"].mean(axis=1), atol=1e-5)
+    mean = obs["sources"].mean(axis=1)
+    np.testing.assert_allclose(action, np.clip(mean, -PRE_TANH_LIMIT, PRE_TANH_LIMIT), atol=1e-5)
+    # and at the start SAC's mean is moderate even for sources at their bounds
+    with th.no_grad():
+        m, _, _ = model.policy.actor.get_action_dist_params(model.policy.obs_to_tensor(obs)[0])
+    assert float(m.abs().max()) <= np.arctanh(PRE_TANH_LIMIT) + 1e-4
 
 
 def test_sac_actor_mean_is_atanh_of_rescaled_aggregate_plus_residual(rng):
@@ -70,7 +77,7 @@ def test_sac_actor_mean_is_atanh_of_rescaled_aggregate_plus_residual(rng):
         mean, log_std, _ = actor.get_action_dist_params(t)
         (h,) = actor.latent_pi(t["obs"])
         f_agg = (actor.mu.theta_agg * t["sources"]).mean(1)  # LunarLander's bounds are [-1, 1]
-        expected = th.atanh(f_agg.clamp(-1 + TANH_EPS, 1 - TANH_EPS)) + actor.mu.aux(h)
+        expected = th.atanh(f_agg.clamp(-PRE_TANH_LIMIT, PRE_TANH_LIMIT)) + actor.mu.aux(h)
     assert th.allclose(mean, expected, atol=1e-5)
     assert not th.equal(actor.mu.theta_agg, th.ones(2, 2))  # trained
     # critics see s_t only

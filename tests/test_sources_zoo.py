@@ -164,7 +164,9 @@ def rewrite(path, mutate_meta=None, mutate_tensors=None, keep_hash=True):
     if mutate_tensors:
         mutate_tensors(tensors)
     if not keep_hash:
-        meta["content_hash"] = content_hash(tensors)
+        from multipolar_cli.zoo import SourceMeta
+
+        meta["content_hash"] = content_hash(tensors, SourceMeta.model_validate(meta))
     save_file(tensors, str(path), metadata={"multipolar": json.dumps(meta)})
 
 
@@ -181,6 +183,18 @@ def test_metadata_failing_validation_is_refused(tmp_path, rng):
 def test_tampered_weights_fail_the_content_hash(tmp_path, rng):
     path = _valid_entry(tmp_path, rng)
     rewrite(path, mutate_tensors=lambda t: t["layers.0.bias"].__setitem__(0, 42.0))
+    with pytest.raises(UserError, match="hash mismatch"):
+        load_source(path)
+
+
+@pytest.mark.parametrize("mutate", [
+    lambda m: m["architecture"].update(activation="relu"),
+    lambda m: m["obs_norm"].update(clip=3.0),
+])
+def test_behaviour_metadata_is_covered_by_the_hash(tmp_path, rng, mutate):
+    """Same tensors, but metadata that changes the actions: the file no longer matches its hash."""
+    path = _valid_entry(tmp_path, rng)
+    rewrite(path, mutate_meta=mutate)
     with pytest.raises(UserError, match="hash mismatch"):
         load_source(path)
 
