@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
+import re
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -35,35 +36,32 @@ app.add_typer(zoo_app, name="zoo")
 out = Console()  # results (tables, JSON) go to stdout
 err = Console(stderr=True)  # progress and messages go to stderr
 
+MAX_SEED = 2**32 - 1  # numpy's and SB3's seed range
 ZooOpt = Annotated[Optional[Path], typer.Option("--zoo", help="Zoo folder (default: the shipped zoo).")]
 SetOpt = Annotated[list[str], typer.Option("--set", help="Override a hyperparameter: key=value (repeatable).")]
 ConfigOpt = Annotated[Optional[Path], typer.Option("--config", help="YAML file of hyperparameter overrides.")]
-JobsOpt = Annotated[int, typer.Option("-j", "--jobs", help="Runs in parallel (one process each).")]
-ThreadsOpt = Annotated[int, typer.Option("--threads", help="Torch threads per run.")]
+JobsOpt = Annotated[int, typer.Option("-j", "--jobs", min=1, help="Runs in parallel (one process each).")]
+ThreadsOpt = Annotated[int, typer.Option("--threads", min=1, help="Torch and BLAS threads per run.")]
 OverwriteRunsOpt = Annotated[bool, typer.Option("--overwrite", help="Retrain runs whose folder is already complete.")]
 
 
 def parse_ints(text: str, what: str) -> list[int]:
-    """`0,1,2` or `8-15` or a mix."""
+    """`0,1,2` or `8-15` or a mix: distinct non-negative integers, in the order given."""
     from multipolar_cli.errors import UserError
 
-    values: list[int] = []
     parts = [p.strip() for p in text.split(",")]
     if not text.strip() or any(not p for p in parts):
         raise UserError(f"{what}: empty or malformed list {text!r} (expected e.g. 0,1,2 or 0-7)")
+    values: list[int] = []
     for p in parts:
-        try:
-            if "-" in p[1:]:
-                a, b = p.split("-", 1) if not p.startswith("-") else ("-" + p[1:].split("-", 1)[0], p[1:].split("-", 1)[1])
-                lo, hi = int(a), int(b)
-                if hi < lo:
-                    raise ValueError
-                values.extend(range(lo, hi + 1))
-            else:
-                values.append(int(p))
-        except ValueError:
-            raise UserError(f"{what}: {p!r} is not an integer or a range like 0-7") from None
-    return values
+        m = re.fullmatch(r"(\d+)(?:-(\d+))?", p)
+        if m is None or (m.group(2) is not None and int(m.group(2)) < int(m.group(1))):
+            raise UserError(f"{what}: {p!r} is not a non-negative integer or a range like 0-7")
+        lo = int(m.group(1))
+        values.extend(range(lo, int(m.group(2) or lo) + 1))
+    if max(values) > MAX_SEED:
+        raise UserError(f"{what}: {max(values)} is too large (at most {MAX_SEED})")
+    return list(dict.fromkeys(values))  # a repeated id or seed would train the same run twice
 
 
 def parse_names(text: str, what: str) -> list[str]:
@@ -121,7 +119,7 @@ def sample_envs(
     env: Annotated[str, typer.Argument(help="Environment family, e.g. cartpole (see `multipolar envs`).")],
     n: Annotated[int, typer.Option("-n", help="Number of instances.")],
     output: Annotated[Path, typer.Option("-o", "--output", help="JSON file to write.")],
-    seed: Annotated[int, typer.Option("--seed", help="Sampling seed: same seed, same file.")] = 0,
+    seed: Annotated[int, typer.Option("--seed", min=0, max=2**32 - 1, help="Sampling seed: same seed, same file.")] = 0,
     ranges: Annotated[list[str], typer.Option("--range", help="Override a range: name=low:high (repeatable).")] = [],
 ) -> None:
     """Sample N environment instances from the paper's parameter ranges into a JSON file.
@@ -242,21 +240,18 @@ def zoo_import(
 
     Example: multipolar zoo import ~/Downloads/hopper-i3-s1.safetensors --zoo myzoo
     """
-    from multipolar_cli.zoo import Zoo, import_entry, load_source
+    from multipolar_cli.zoo import Zoo, import_entries
 
-    z = Zoo(zoo)
-    for f in files:  # check every file before copying any
-        load_source(f)
-    for f in files:
-        err.print(f"imported {import_entry(f, z.root, overwrite)}")
+    for dest in import_entries(files, Zoo(zoo).root, overwrite):
+        err.print(f"imported {dest}")
 
 
 @zoo_app.command("evaluate")
 def zoo_evaluate(
     entry_ids: Annotated[str, typer.Argument(help="Zoo id(s): a or a,b,c.")],
     zoo: ZooOpt = None,
-    episodes: Annotated[int, typer.Option("--episodes", help="Episodes per policy.")] = 10,
-    seed: Annotated[int, typer.Option("--seed", help="Seed of the first episode.")] = 0,
+    episodes: Annotated[int, typer.Option("--episodes", min=1, help="Episodes per policy.")] = 10,
+    seed: Annotated[int, typer.Option("--seed", min=0, max=2**31 - 1000, help="Seed of the first episode.")] = 0,
     instances_file: Annotated[Optional[Path], typer.Option("--instances", help="Evaluate on this file's --target "
                                                            "instead of the source's own instance.")] = None,
     target: Annotated[Optional[int], typer.Option("--target", help="Instance id in --instances.")] = None,
@@ -278,12 +273,14 @@ def zoo_evaluate(
         raise UserError("--instances and --target go together")
     z = Zoo(zoo)
     entries = [z.load(i) for i in parse_names(entry_ids, "zoo ids")]
-    inst = instances.read(instances_file).get(target) if instances_file is not None else None
+    inst_set = instances.read(instances_file) if instances_file is not None else None
+    inst = inst_set.get(target) if inst_set is not None else None
+    for e in entries:
+        if inst_set is not None and inst_set.family != e.meta.family:
+            raise UserError(f"source {e.meta.id} is from env {e.meta.family}, the instances are {inst_set.family}")
     rows = []
     for e in entries:
         family = get_family(e.meta.family)
-        if inst is not None and instances.read(instances_file).family != family.name:
-            raise UserError(f"source {e.meta.id} is from env {family.name}, the instances file is not")
         params = inst.params if inst is not None else e.meta.instance.params
         res = compare(family, params, e.actor, episodes, seed)
         rows.append({"id": e.meta.id, "env": family.name, "evaluated_on": "own instance" if inst is None
@@ -336,7 +333,7 @@ def transfer(
     from multipolar_cli.training import check_sources, make_transfer_job
     from multipolar_cli.zoo import Zoo
 
-    methods = parse_names(method, "--method")
+    methods = list(dict.fromkeys(parse_names(method, "--method")))
     for m in methods:
         if m not in ALL_METHODS:
             raise UserError(f"unknown method {m!r} (known: {', '.join(ALL_METHODS)})")
@@ -375,7 +372,8 @@ def sweep(
     runs: Annotated[Path, typer.Option("--runs", help="Folder for run folders.")] = Path("runs"),
     zoo: ZooOpt = None,
     pool: Annotated[Optional[str], typer.Option("--pool", help="Draw sources only from these zoo ids.")] = None,
-    sampling_seed: Annotated[int, typer.Option("--sampling-seed", help="Seed of the source-set draws.")] = 0,
+    sampling_seed: Annotated[int, typer.Option("--sampling-seed", min=0, max=2**32 - 1,
+                                               help="Seed of the source-set draws.")] = 0,
     jobs: JobsOpt = 1,
     sets: SetOpt = [],
     config: ConfigOpt = None,
@@ -399,7 +397,7 @@ def sweep(
     from multipolar_cli.runner import run_jobs
     from multipolar_cli.zoo import Zoo
 
-    method_list = parse_names(methods, "--methods")
+    method_list = list(dict.fromkeys(parse_names(methods, "--methods")))
     for m in method_list:
         if m not in ALL_METHODS:
             raise UserError(f"unknown method {m!r} (known: {', '.join(ALL_METHODS)})")
@@ -441,8 +439,8 @@ def _print_runs(outcomes, budget: int) -> None:
 @app.command("evaluate")
 def evaluate(
     run_dirs: Annotated[list[Path], typer.Argument(help="Finished run folders.")],
-    episodes: Annotated[int, typer.Option("--episodes", help="Episodes per run.")] = 10,
-    seed: Annotated[int, typer.Option("--seed", help="Seed of the first episode.")] = 0,
+    episodes: Annotated[int, typer.Option("--episodes", min=1, help="Episodes per run.")] = 10,
+    seed: Annotated[int, typer.Option("--seed", min=0, max=2**31 - 1000, help="Seed of the first episode.")] = 0,
     zoo: Annotated[Optional[Path], typer.Option("--zoo", help="Zoo holding the sources (default: the "
                                                 "one the run was trained with).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
@@ -481,7 +479,7 @@ def report(
     fmt: Annotated[str, typer.Option("--format", help="table, markdown, csv or json.")] = "table",
     resamples: Annotated[int, typer.Option("--resamples", help="Bootstrap resamples.")] = 10_000,
     confidence: Annotated[float, typer.Option("--confidence", help="Confidence level.")] = 0.95,
-    seed: Annotated[int, typer.Option("--seed", help="Bootstrap seed.")] = 0,
+    seed: Annotated[int, typer.Option("--seed", min=0, max=2**32 - 1, help="Bootstrap seed.")] = 0,
     plot: Annotated[Optional[Path], typer.Option("--plot", help="Also save learning curves (mean ± 1 s.e., "
                                                  "the paper's Figure 3) to this image file.")] = None,
 ) -> None:
@@ -505,6 +503,9 @@ def report(
     loaded = rep.load_runs(runs, unreadable)
     if unreadable:
         err.print(f"warning: skipped {len(unreadable)} unreadable run folder(s), e.g. {unreadable[0]}",
+                  markup=False, highlight=False)
+    for group in rep.mixed_groups(loaded):
+        err.print(f"warning: {group} pools runs with different hyperparameters, budgets or instance files",
                   markup=False, highlight=False)
     rows = rep.summarize(loaded, budgets, resamples, confidence, seed)
     if plot is not None:
@@ -553,6 +554,10 @@ def main() -> None:
     except ClickException as e:
         err.print(f"error: {e.format_message()}", markup=False, highlight=False, soft_wrap=True)
         sys.exit(e.exit_code)
+    except OSError as e:  # a folder where a file goes, no permission, a full disk: the user's to fix
+        where = f": {e.filename}" if e.filename else ""
+        err.print(f"error: {e.strerror or e}{where}", markup=False, highlight=False, soft_wrap=True)
+        sys.exit(2)
     except (Abort, KeyboardInterrupt):
         err.print("aborted", markup=False)
         sys.exit(130)

@@ -8,7 +8,7 @@ from typing import Any, Literal
 
 import torch as th
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, PositiveInt, ValidationError, field_validator, model_validator
 from stable_baselines3.common.utils import LinearSchedule
 
 from multipolar_cli.envs.base import EnvFamily
@@ -21,11 +21,15 @@ ACTIVATIONS = {"tanh": th.nn.Tanh, "relu": th.nn.ReLU}
 
 
 def _check_schedule(v: Schedule) -> Schedule:
+    start = v
     if isinstance(v, str):
-        if not v.startswith("lin_"):
-            raise ValueError(f"schedule {v!r} must be a number or 'lin_<start>'")
-        float(v[4:])
-    elif v <= 0:
+        try:
+            if not v.startswith("lin_"):
+                raise ValueError
+            start = float(v[4:])
+        except ValueError:
+            raise ValueError(f"schedule {v!r} must be a number or 'lin_<start>'") from None
+    if not start > 0:
         raise ValueError("must be positive")
     return v
 
@@ -42,7 +46,7 @@ class _Common(BaseModel):
     n_envs: int = Field(gt=0)
     gamma: float = Field(gt=0, le=1)
     learning_rate: Schedule
-    net_arch: list[int]
+    net_arch: list[PositiveInt]
     activation: Literal["tanh", "relu"]
     normalize_obs: bool
     normalize_reward: bool
@@ -62,6 +66,13 @@ class PPOConfig(_Common):
     max_grad_norm: float = 0.5
 
     _clip = field_validator("clip_range")(_check_schedule)
+
+    @model_validator(mode="after")
+    def _rollout(self) -> PPOConfig:
+        # SB3 normalises advantages per minibatch: it needs at least two samples in each
+        if self.batch_size < 2 or self.n_steps * self.n_envs < 2:
+            raise ValueError("batch_size and n_steps * n_envs must be at least 2")
+        return self
 
     def sb3_kwargs(self) -> dict[str, Any]:
         return dict(

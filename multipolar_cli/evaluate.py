@@ -36,7 +36,9 @@ def source_policy(actor: SourceActor) -> Callable[[np.ndarray], np.ndarray]:
 
 
 def random_policy(family: EnvFamily, params: Mapping[str, float], seed: int) -> Callable[[np.ndarray], np.ndarray]:
-    space = family.make(params).action_space
+    env = family.make(params)
+    space = env.action_space
+    env.close()
     space.seed(seed)
     return lambda obs: space.sample()
 

@@ -27,7 +27,7 @@ def learning_curves(runs: Iterable[Run], bins: int = 50, max_steps: int | None =
                     ) -> tuple[np.ndarray, dict[tuple[str, str, int], tuple[np.ndarray, np.ndarray, np.ndarray]]]:
     """Bin centres, and per (env, method, K): mean over runs, standard error, runs per bin."""
     runs = list(runs)
-    top = max_steps or max(int(r.timesteps.max()) for r in runs if r.timesteps.size)
+    top = max_steps or max((int(r.timesteps.max()) for r in runs if r.timesteps.size), default=1)
     edges = np.linspace(0, top, bins + 1)
     groups: dict[tuple[str, str, int], list[np.ndarray]] = {}
     for r in runs:

@@ -110,14 +110,14 @@ class MultipolarPolicy(ActorCriticPolicy):
     def __init__(self, observation_space: spaces.Dict, action_space: spaces.Space, lr_schedule,
                  method: str = "multipolar", **kwargs: Any):
         _check_obs_space(observation_space)
+        d = observation_space["sources"].shape[1]
+        n = action_space.n if isinstance(action_space, spaces.Discrete) else get_action_dim(action_space)
+        if d != n:
+            raise ValueError(f"sources give {d} actions, the env takes {n}")
         self.method = method
         self.head_class, self.head_options = _head(method)
         kwargs.setdefault("features_extractor_class", SourceObsExtractor)
         super().__init__(observation_space, action_space, lr_schedule, **kwargs)
-
-    @property
-    def n_sources(self) -> int:
-        return int(self.observation_space["sources"].shape[0])
 
     def _build_mlp_extractor(self) -> None:
         self.mlp_extractor = SourcePassthroughMlp(self.features_extractor.obs_dim, self.net_arch,

@@ -37,6 +37,8 @@ class Run:
     target: int
     timesteps: np.ndarray  # episode end, in env steps
     returns: np.ndarray
+    trained_steps: int | None = None  # how far the run trained; a budget beyond it is not scored
+    config: str | None = None  # digest of its hyperparameters and instances file
 
 
 def run_score(timesteps: np.ndarray, returns: np.ndarray, at: int) -> float:
@@ -64,7 +66,7 @@ def bootstrap_ci(values: Sequence[float], n_resamples: int = 10_000, confidence:
 
 
 def load_runs(root: str | Path, unreadable: list[str] | None = None) -> list[Run]:
-    """Every finished run under `root` (a run folder appears only once complete: `.partial` until then).
+    """Every finished run under `root` (a run folder appears only once complete: `.partial-*` until then).
 
     Reads each run's episodes.safetensors (one small file); falls back to config.json + episodes.csv.
     Folders that look like runs but cannot be read are listed in `unreadable`.
@@ -74,7 +76,7 @@ def load_runs(root: str | Path, unreadable: list[str] | None = None) -> list[Run
         raise UserError(f"runs folder {root} does not exist")
     runs = []
     for dirpath, dirnames, filenames in os.walk(root):  # os.walk: pathlib costs ~40 % more at 10k runs
-        dirnames[:] = sorted(d for d in dirnames if not d.endswith(".partial"))
+        dirnames[:] = sorted(d for d in dirnames if ".partial" not in d)  # incomplete or failed runs
         if "config.json" not in filenames:
             continue
         try:
@@ -95,14 +97,22 @@ def _read_binary(path: str) -> Run:
         meta = json.loads(f.metadata()["multipolar"])
         t, r = f.get_tensor("timestep"), f.get_tensor("return")
     return Run(name=meta["name"], env=meta["env"], method=meta["method"], k=int(meta["k"]), seed=int(meta["seed"]),
-               target=int(meta["target"]), timesteps=t, returns=r)
+               target=int(meta["target"]), timesteps=t, returns=r, trained_steps=meta.get("trained_steps"),
+               config=meta.get("config"))
 
 
 def _read_text(run_dir: Path) -> Run:
+    from multipolar_cli.training import config_digest
+
     cfg = json.loads((run_dir / "config.json").read_text())
     t, r = read_episodes(run_dir / "episodes.csv")
+    try:
+        trained = json.loads((run_dir / "status.json").read_text()).get("timesteps")
+    except (OSError, ValueError):
+        trained = None
     return Run(name=cfg["name"], env=cfg["env"], method=cfg["method"], k=int(cfg["k"]), seed=int(cfg["seed"]),
-               target=int(cfg["target"]["id"]), timesteps=t, returns=r)
+               target=int(cfg["target"]["id"]), timesteps=t, returns=r, trained_steps=trained,
+               config=config_digest(cfg))
 
 
 def read_episodes(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -121,7 +131,8 @@ def _method_key(method: str) -> tuple[int, str]:
 
 def summarize(runs: Iterable[Run], at: Sequence[int], n_resamples: int = 10_000, confidence: float = 0.95,
               seed: int = 0) -> list[dict[str, Any]]:
-    """One row per (env, method, K) group and budget: mean, lo, hi, n_runs."""
+    """One row per (env, method, K) group and budget: mean, lo, hi, n_runs (the runs that trained at
+    least that many steps and finished an episode by then)."""
     groups: dict[tuple[str, str, int], list[Run]] = {}
     for run in runs:
         groups.setdefault((run.env, run.method, run.k), []).append(run)
@@ -129,7 +140,8 @@ def summarize(runs: Iterable[Run], at: Sequence[int], n_resamples: int = 10_000,
     for env, method, k in sorted(groups, key=lambda g: (g[0], _method_key(g[1]), g[2])):
         members = groups[(env, method, k)]
         for n in at:
-            scores = [s for r in members if not math.isnan(s := run_score(r.timesteps, r.returns, n))]
+            reached = [r for r in members if r.trained_steps is None or r.trained_steps >= n]
+            scores = [s for r in reached if not math.isnan(s := run_score(r.timesteps, r.returns, n))]
             if scores:
                 mean, lo, hi = bootstrap_ci(scores, n_resamples, confidence, seed)
             else:
@@ -137,6 +149,14 @@ def summarize(runs: Iterable[Run], at: Sequence[int], n_resamples: int = 10_000,
             rows.append({"env": env, "method": method, "K": k, "at": int(n),
                          "mean": mean, "lo": lo, "hi": hi, "n_runs": len(scores)})
     return rows
+
+
+def mixed_groups(runs: Iterable[Run]) -> list[str]:
+    """(env, method, K) groups whose runs differ in hyperparameters, budget or instances file."""
+    configs: dict[tuple[str, str, int], set[str]] = {}
+    for r in runs:
+        configs.setdefault((r.env, r.method, r.k), set()).add(r.config or "?")
+    return [f"{env} {label(method, k)}" for (env, method, k), c in sorted(configs.items()) if len(c) > 1]
 
 
 def _num(x: float) -> str:

@@ -71,6 +71,14 @@ def load_target(run_dir: str | Path, zoo: str | Path | None = None) -> Target:
         raise UserError(f"{path} is not a readable target policy ({str(e).splitlines()[0] if str(e) else e})") from None
     if meta.get("format") != "multipolar.target":
         raise UserError(f"{path} is not a multipolar target policy")
+    try:
+        return _build(meta, tensors, zoo)
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:  # a tampered or foreign file
+        raise UserError(f"{path} does not describe a loadable target ({type(e).__name__}: "
+                        f"{str(e).splitlines()[0] if str(e) else ''})") from None
+
+
+def _build(meta: dict[str, Any], tensors: dict[str, th.Tensor], zoo: str | Path | None) -> Target:
     family = get_family(meta["env"])
     cfg = resolve(family, meta["hyperparameters"])
     method = meta["method"]

@@ -7,6 +7,7 @@ import json
 import platform
 import shutil
 import time
+import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -17,6 +18,7 @@ import numpy as np
 import stable_baselines3
 import torch as th
 from safetensors.numpy import save_file
+from gymnasium import spaces
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.env_util import make_vec_env
@@ -85,7 +87,7 @@ def deterministic_actor(model: BaseAlgorithm, cfg: TrainConfig) -> SourceActor:
         out = "tanh"
     else:  # PPO: argmax of the logits, or the Gaussian mean clipped to the bounds
         linears = [m for m in policy.mlp_extractor.policy_net if isinstance(m, nn.Linear)] + [policy.action_net]
-        out = "argmax" if space.__class__.__name__ == "Discrete" else "clip"
+        out = "argmax" if isinstance(space, spaces.Discrete) else "clip"
     norm = find_vecnormalize(model.get_env())
     rms = norm.obs_rms if norm is not None and norm.norm_obs else None
     return SourceActor(
@@ -149,8 +151,12 @@ def train_source(job: SourceJob, report: ProgressFn) -> dict[str, Any]:
     inst = Instance.model_validate(job.instance)
     cfg = resolve(family, job.config)
     venv = make_venv(family, inst.params, cfg, job.seed)
-    model = build_model(cfg, venv, job.seed)
-    episodes = _learn(model, cfg.timesteps, report)
+    try:
+        model = build_model(cfg, venv, job.seed)
+        episodes = _learn(model, cfg.timesteps, report)
+        actor = deterministic_actor(model, cfg)
+    finally:
+        venv.close()
     obs_spec, act_spec = env_spaces(family, inst.params)
     final = episodes.recent_mean(100)
     meta = {
@@ -168,8 +174,7 @@ def train_source(job: SourceJob, report: ProgressFn) -> dict[str, Any]:
         "observation_space": obs_spec.model_dump(),
         "action_space": act_spec.model_dump(),
     }
-    path = save_source(job.zoo, deterministic_actor(model, cfg), meta, overwrite=job.overwrite)
-    venv.close()
+    path = save_source(job.zoo, actor, meta, overwrite=job.overwrite)
     return {"id": job.entry_id, "path": str(path), "final_return": meta["final_return"]}
 
 
@@ -260,7 +265,8 @@ def _versions() -> dict[str, str]:
 
 
 def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
-    """Train one target; its run folder appears (renamed from `<name>.partial`) only when complete."""
+    """Train one target; its run folder appears (renamed from `<name>.partial-<random>`) only when
+    complete. A failed run leaves its partial folder, status "failed", for inspection."""
     family = get_family(job.family)
     inst = Instance.model_validate(job.instance)
     cfg = resolve(family, job.config)
@@ -269,9 +275,8 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
     if done is not None and not job.overwrite:  # the name covers everything that determines the run
         report(done.get("timesteps", 0), done.get("final_return"))
         return {"name": job.name, "path": str(final_dir), "final_return": done.get("final_return"), "skipped": True}
-    work = Path(job.runs) / f"{job.name}.partial"
-    if work.exists():
-        shutil.rmtree(work)
+    # a folder of its own: two processes given the same run never write into each other's files
+    work = Path(job.runs) / f"{job.name}.partial-{uuid.uuid4().hex[:8]}"
     work.mkdir(parents=True)
     started = datetime.now(timezone.utc).isoformat(timespec="seconds")
     config = {
@@ -285,6 +290,7 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
     atomic_write_json(work / "config.json", config)
     atomic_write_json(work / "status.json", {"status": "running", "started": started})
     t0 = time.monotonic()
+    venv = None
     try:
         bank = None
         if job.method != "mlp":
@@ -297,16 +303,15 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
         model = build_model(cfg, venv, job.seed, job.method)
         extra = []
         snaps = None
-        if job.method != "mlp" and theta_agg(transfer_head(model)) is not None:
+        if job.method != "mlp" and isinstance(getattr(transfer_head(model), "theta_agg", None), nn.Parameter):
             snaps = Snapshots(lambda: theta_agg(transfer_head(model)), cfg.timesteps // job.snapshots)
             extra.append(snaps)
         episodes = _learn(model, cfg.timesteps, report, extra)
-        write_episodes(work, episodes, config)
+        write_episodes(work, episodes, config, int(model.num_timesteps))
         if snaps is not None:
             atomic_write_json(work / "theta_agg.json", {
                 "timesteps": snaps.timesteps, "theta_agg": [v.tolist() for v in snaps.values]})
         save_target_policy(work / "policy.safetensors", model, config)
-        venv.close()
         status = {"status": "done", "started": started,
                   "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
                   "timesteps": int(model.num_timesteps), "episodes": len(episodes.rows),
@@ -316,8 +321,15 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
     except BaseException as e:
         atomic_write_json(work / "status.json", {"status": "failed", "started": started, "error": str(e)})
         raise
+    finally:
+        if venv is not None:
+            venv.close()
     if final_dir.exists():
-        shutil.rmtree(final_dir)
+        if job.overwrite or completed_run(final_dir) is None:
+            shutil.rmtree(final_dir)
+        else:  # the same run finished meanwhile in another process: keep the first complete one
+            shutil.rmtree(work)
+            return {"name": job.name, "path": str(final_dir), "final_return": status["final_return"]}
     work.rename(final_dir)
     return {"name": job.name, "path": str(final_dir), "final_return": status["final_return"]}
 
@@ -325,12 +337,20 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
 RUN_KEYS = ("name", "env", "method", "k", "seed")
 
 
-def write_episodes(run_dir: Path, episodes: EpisodeLog, config: dict) -> None:
+def config_digest(config: dict) -> str:
+    """Identity of what a group of runs should share: hyperparameters (budget included) and instances."""
+    blob = json.dumps({"hyperparameters": config.get("hyperparameters"),
+                       "instances": config.get("target", {}).get("instances_file")}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+def write_episodes(run_dir: Path, episodes: EpisodeLog, config: dict, trained_steps: int) -> None:
     """episodes.csv for people and spreadsheets; the same columns as episodes.safetensors, whose
     metadata also carries the run's grouping keys, so `report` reads one small binary file per run."""
     atomic_write_text(run_dir / "episodes.csv", episodes.csv())
     meta = {"multipolar": json.dumps({"format": "multipolar.episodes", "format_version": 1,
-                                      **{k: config[k] for k in RUN_KEYS}, "target": config["target"]["id"]})}
+                                      **{k: config[k] for k in RUN_KEYS}, "target": config["target"]["id"],
+                                      "trained_steps": trained_steps, "config": config_digest(config)})}
     atomic_write(run_dir / "episodes.safetensors", lambda p: save_file(episodes.arrays(), str(p), metadata=meta))
 
 

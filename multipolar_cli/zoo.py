@@ -12,6 +12,7 @@ import json
 import os
 import re
 from dataclasses import dataclass
+from collections.abc import Callable, Sequence
 from datetime import datetime, timezone
 from importlib import resources
 from pathlib import Path
@@ -174,14 +175,15 @@ def _read(path: Path) -> tuple[SourceMeta, dict[str, np.ndarray] | None]:
         raise UserError(f"zoo entry {name}: {path} is not a readable safetensors file ({first})") from None
 
 
-def load_source(path: str | Path) -> ZooEntry:
+def load_source(path: str | Path, expected_id: str | None = None) -> ZooEntry:
+    """Read and fully check a zoo file; its id must be its file name (or `expected_id`)."""
     path = Path(path)
     if not path.is_file():
         raise UserError(f"zoo entry {path.stem}: {path} does not exist")
     meta, tensors = _read(path)
     if content_hash(tensors, meta) != meta.content_hash:
         raise UserError(f"zoo entry {meta.id}: content hash mismatch, the file is corrupt")
-    if meta.id != path.stem:
+    if meta.id != (expected_id or path.stem):
         raise UserError(f"zoo entry {path.stem}: file name does not match its id {meta.id!r}")
     arch = meta.architecture
     n_layers = len(arch.hidden) + 1
@@ -261,15 +263,26 @@ class Zoo:
         return [m for m in metas if family is None or m.family == family]
 
 
-def import_entry(path: str | Path, zoo_dir: str | Path, overwrite: bool = False) -> Path:
-    """Validate a zoo file from anywhere (full check: header, metadata, hash, shapes), then copy it in."""
-    entry = load_source(path)  # raises UserError on anything wrong, before touching the zoo
-    dest = Path(zoo_dir) / f"{entry.meta.id}.safetensors"
-    if dest.exists() and not overwrite:
-        raise UserError(f"zoo entry {entry.meta.id} already exists in {zoo_dir} (pass --overwrite to replace it)")
-    data = Path(path).read_bytes()
-    atomic_write(dest, lambda p: p.write_bytes(data))
-    return dest
+def import_entries(paths: Sequence[str | Path], zoo_dir: str | Path, overwrite: bool = False) -> list[Path]:
+    """Add zoo files from anywhere: every file is fully checked (header, metadata, hash, shapes) and
+    every destination cleared before any is copied; the bytes written are the bytes checked."""
+    plan: dict[str, tuple[Path, bytes]] = {}
+    for path in paths:
+        entry = load_source(path)
+        if entry.meta.id in plan:
+            raise UserError(f"zoo entry {entry.meta.id} is given twice ({plan[entry.meta.id][0]} and {path})")
+        dest = Path(zoo_dir) / f"{entry.meta.id}.safetensors"
+        if dest.exists() and not overwrite:
+            raise UserError(f"zoo entry {entry.meta.id} already exists in {zoo_dir} (pass --overwrite to replace it)")
+        plan[entry.meta.id] = (dest, Path(path).read_bytes())
+
+    def write_checked(entry_id: str, data: bytes) -> Callable[[Path], None]:
+        def write(tmp: Path) -> None:
+            tmp.write_bytes(data)
+            load_source(tmp, expected_id=entry_id)  # the file may have changed since it was checked
+        return write
+
+    return [atomic_write(dest, write_checked(i, data)) for i, (dest, data) in plan.items()]
 
 
 def summary(meta: SourceMeta) -> dict[str, Any]:

@@ -61,7 +61,7 @@ def test_transfer_and_report_end_to_end(tiny_zoo, tmp_path):
                    "--zoo", str(tiny_zoo["zoo"]), "-j", "2", "--set", "n_envs=2", "--set", "batch_size=64")
     assert proc.returncode == 0, proc.stderr
     dirs = sorted(p for p in runs.iterdir() if p.is_dir())
-    assert len(dirs) == 4 and not any(p.name.endswith(".partial") for p in dirs)
+    assert len(dirs) == 4 and not any(".partial" in p.name for p in dirs)
     d = dirs[0]
     assert {p.name for p in d.iterdir()} == {"config.json", "status.json", "episodes.csv", "episodes.safetensors",
                                              "theta_agg.json", "policy.safetensors"}
@@ -316,3 +316,25 @@ def test_zoo_import_checks_before_copying(tiny_zoo, tmp_path):
     run_cli("zoo", "import", str(good), "--zoo", str(dest), check=True)
     assert (dest / "cartpole-i0-s1.safetensors").read_bytes() == good.read_bytes()
     assert_user_error(run_cli("zoo", "import", str(good), "--zoo", str(dest)), "already exists")
+
+
+def test_repeated_targets_and_seeds_plan_each_run_once(tiny_zoo, tmp_path):
+    proc = run_cli("transfer", "--instances", str(tiny_zoo["cartpole"]), "--target", "4,4-5", "--method", "mlp,mlp",
+                   "--timesteps", "128", "--seed", "1,1", "--runs", str(tmp_path / "runs"), "--set", "n_envs=2",
+                   "--set", "batch_size=64", "-j", "2")
+    assert proc.returncode == 0, proc.stderr
+    assert sorted(p.name.split("-")[3] for p in (tmp_path / "runs").iterdir()) == ["i4", "i5"]
+
+
+def test_os_errors_are_one_line(tmp_path):
+    assert_user_error(run_cli("sample-envs", "cartpole", "-n", "2", "-o", str(tmp_path)), "is a folder")
+
+
+def test_zoo_import_refuses_the_same_id_twice(tiny_zoo, tmp_path):
+    good = tiny_zoo["zoo"] / "cartpole-i0-s1.safetensors"
+    copy = tmp_path / "elsewhere" / "cartpole-i0-s1.safetensors"
+    copy.parent.mkdir()
+    copy.write_bytes(good.read_bytes())
+    dest = tmp_path / "mine"
+    assert_user_error(run_cli("zoo", "import", str(good), str(copy), "--zoo", str(dest)), "given twice")
+    assert not dest.exists()

@@ -88,7 +88,7 @@ def _write_run(root, name, rows, method="multipolar", k=4):
     (d / "config.json").write_text(json.dumps(cfg))
     log = EpisodeLog()
     log.rows = rows
-    write_episodes(d, log, cfg)
+    write_episodes(d, log, cfg, trained_steps=100_000)
     return d
 
 
@@ -144,3 +144,25 @@ def test_plot_is_written(tmp_path, rng):
 
     out = plot_learning_curves(synthetic_runs(rng, n=3), tmp_path / "curves.png")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_budgets_beyond_a_run_are_not_scored_and_mixed_configs_are_flagged(tmp_path):
+    from multipolar_cli.callbacks import EpisodeLog
+    from multipolar_cli.report import mixed_groups
+    from multipolar_cli.training import write_episodes
+
+    for name, steps in (("short", 50_000), ("long", 100_000)):
+        d = tmp_path / name
+        d.mkdir()
+        cfg = {"name": name, "env": "cartpole", "method": "mlp", "k": 0, "seed": 1, "target": {"id": 1},
+               "hyperparameters": {"timesteps": steps}}
+        (d / "config.json").write_text(json.dumps(cfg))
+        log = EpisodeLog()
+        log.rows = [(t, 0, float(t) / 1000, 10) for t in range(10_000, steps + 1, 10_000)]
+        write_episodes(d, log, cfg, trained_steps=steps)
+    runs = load_runs(tmp_path)
+    rows = {r["at"]: r for r in summarize(runs, [50_000, 100_000])}
+    assert rows[50_000]["n_runs"] == 2
+    assert rows[100_000]["n_runs"] == 1  # the 50K run does not count at 100K
+    assert rows[100_000]["mean"] == pytest.approx(np.mean(np.arange(10, 101, 10)))
+    assert mixed_groups(runs) == ["cartpole mlp"]

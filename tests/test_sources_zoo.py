@@ -277,3 +277,26 @@ def test_handmade_linear_controller_is_a_zoo_source(tmp_path):
     assert entry.meta.architecture.hidden == [] and entry.meta.algorithm == "handmade"
     obs = np.random.default_rng(1).normal(size=(500, 4))
     np.testing.assert_array_equal(SourceBank([entry.actor])(obs)[:, 0].argmax(1), (obs @ gains > 0).astype(int))
+
+
+@pytest.mark.parametrize("mutate,fragment", [
+    (lambda t: t.update({"obs_norm.var": t["obs_norm.var"][:1].copy()}), "statistics of shapes"),
+    (lambda t: t["obs_norm.var"].__setitem__(0, -1.0), "negative observation variance"),
+    (lambda t: t["layers.1.weight"].__setitem__((0, 0), np.nan), "finite"),
+])
+def test_inconsistent_source_arrays_are_refused(tmp_path, rng, mutate, fragment):
+    path = _valid_entry(tmp_path, rng)
+    rewrite(path, mutate_tensors=mutate, keep_hash=False)
+    with pytest.raises(UserError, match=fragment):
+        load_source(path)
+
+
+def test_policy_refuses_sources_of_another_action_size(rng):
+    from stable_baselines3 import PPO
+
+    from multipolar_cli.policies import MultipolarPolicy
+
+    bank = SourceBank([random_actor(rng, d=3) for _ in range(2)])  # 3 actions for CartPole's 2
+    venv = SourceActions(make_vec_env("CartPole-v1", n_envs=1, seed=0, vec_env_cls=DummyVecEnv), bank)
+    with pytest.raises(ValueError, match="sources give 3 actions, the env takes 2"):
+        PPO(MultipolarPolicy, venv)
