@@ -36,7 +36,7 @@ def write_runs(root: Path, n_runs: int, episodes: int, seed: int = 0) -> None:
         log = EpisodeLog()
         t = np.sort(rng.integers(1, 100_000, size=episodes))
         log.rows = [(int(a), j % 8, float(b), int(abs(b))) for j, (a, b) in enumerate(zip(t, rng.normal(100, 20, episodes)))]
-        write_episodes(d, log, cfg)
+        write_episodes(d, log, cfg, trained_steps=100_000)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -299,6 +299,26 @@ def zoo_evaluate(
     out.print(t)
 
 
+def _targets_setup(methods: str, flag: str, instances_file: Path, config: Optional[Path], sets: list[str],
+                   timesteps: Optional[int], zoo: Optional[Path]):
+    """What `transfer` and `sweep` both check first: methods, instances, hyperparameters, zoo."""
+    from multipolar_cli import instances
+    from multipolar_cli.config import resolve
+    from multipolar_cli.envs import get_family
+    from multipolar_cli.errors import UserError
+    from multipolar_cli.heads import ALL_METHODS
+    from multipolar_cli.zoo import Zoo
+
+    method_list = list(dict.fromkeys(parse_names(methods, flag)))
+    for m in method_list:
+        if m not in ALL_METHODS:
+            raise UserError(f"unknown method {m!r} (known: {', '.join(ALL_METHODS)})")
+    inst_set = instances.read(instances_file)
+    family = get_family(inst_set.family)
+    cfg = resolve(family, _overrides(config, sets), timesteps)
+    return method_list, inst_set, family, cfg, Zoo(zoo)
+
+
 @app.command("transfer")
 def transfer(
     instances_file: Annotated[Path, typer.Option("--instances", help="Instances JSON holding the target.")],
@@ -324,23 +344,12 @@ def transfer(
     Example: multipolar transfer --instances cartpole.json --target 8 --sources a,b,c,d \\
     --method multipolar --timesteps 50000 --seed 1,2 --runs runs -j 2
     """
-    from multipolar_cli import instances
-    from multipolar_cli.config import resolve
-    from multipolar_cli.envs import get_family
     from multipolar_cli.errors import UserError
-    from multipolar_cli.heads import ALL_METHODS
     from multipolar_cli.runner import run_jobs
     from multipolar_cli.training import check_sources, make_transfer_job
-    from multipolar_cli.zoo import Zoo
 
-    methods = list(dict.fromkeys(parse_names(method, "--method")))
-    for m in methods:
-        if m not in ALL_METHODS:
-            raise UserError(f"unknown method {m!r} (known: {', '.join(ALL_METHODS)})")
-    inst_set = instances.read(instances_file)
-    family = get_family(inst_set.family)
-    cfg = resolve(family, _overrides(config, sets), timesteps)
-    zoo_obj = Zoo(zoo)
+    methods, inst_set, family, cfg, zoo_obj = _targets_setup(method, "--method", instances_file, config, sets,
+                                                             timesteps, zoo)
     source_ids = parse_names(sources, "--sources") if sources is not None else []
     if any(m != "mlp" for m in methods) and not source_ids:
         raise UserError("--sources is required for transfer methods (e.g. --sources a,b,c,d)")
@@ -388,25 +397,14 @@ def sweep(
     Example: multipolar sweep --instances zoo/instances/cartpole.json --targets 8-15 \\
     --methods mlp,rpl,a2t,multipolar --k 4 --source-sets 3 --seeds 1,2,3 --timesteps 100000 -j 2
     """
-    from multipolar_cli import instances
     from multipolar_cli import sweep as sweep_lib
-    from multipolar_cli.config import resolve
-    from multipolar_cli.envs import get_family
     from multipolar_cli.errors import UserError
-    from multipolar_cli.heads import ALL_METHODS
     from multipolar_cli.runner import run_jobs
-    from multipolar_cli.zoo import Zoo
 
-    method_list = list(dict.fromkeys(parse_names(methods, "--methods")))
-    for m in method_list:
-        if m not in ALL_METHODS:
-            raise UserError(f"unknown method {m!r} (known: {', '.join(ALL_METHODS)})")
     if k < 1 or source_sets < 1:
         raise UserError("--k and --source-sets must be at least 1")
-    inst_set = instances.read(instances_file)
-    family = get_family(inst_set.family)
-    cfg = resolve(family, _overrides(config, sets), timesteps)
-    zoo_obj = Zoo(zoo)
+    method_list, inst_set, family, cfg, zoo_obj = _targets_setup(methods, "--methods", instances_file, config, sets,
+                                                                 timesteps, zoo)
     ids = parse_names(pool, "--pool") if pool is not None else [m.id for m in zoo_obj.list(family.name)]
     entries = [zoo_obj.load(i) for i in ids]
     plan = sweep_lib.plan(family, [inst_set.get(t) for t in parse_ints(targets, "--targets")], method_list,
