@@ -4,9 +4,10 @@
     .venv/bin/python benchmarks/throughput.py --envs cartpole --reps 3 --json out.json
 
 Runs alternate (plain, K=1, K=4, ... then again) so that machine drift hits all of them alike; each
-figure is the median over repetitions. Every run uses the env's paper preset, identical for plain
+ratio is taken within a repetition, then the median over repetitions. Every run uses the env's paper preset, identical for plain
 PPO (`MlpPolicy`) and MULTIPOLAR (`multipolar transfer`'s own code path), one torch thread.
-Source policies are random MLPs of the zoo's architecture: speed does not depend on their skill.
+Source policies are random MLPs of the zoo's architecture, with observation statistics where the
+env's preset normalises (as the zoo's): speed does not depend on their skill.
 Also measured: inference of a trained target alone (sources + policy, deterministic action from a
 raw observation) against one MLP of the same size, for a batch of 1 and of 1024.
 """
@@ -27,12 +28,12 @@ from multipolar_cli.runner import set_threads
 from multipolar_cli.sources import SourceActor, SourceBank
 from multipolar_cli.training import build_model, make_venv
 
-STEPS = {"cartpole": 20_480, "acrobot": 16_384, "hopper": 32_768, "ant": 16_384, "pendulum-swingup": 32_768,
+STEPS = {"cartpole": 20_480, "acrobot": 16_384, "hopper": 16_384, "ant": 16_384, "pendulum-swingup": 32_768,
          "lunarlander": 2_000}
 
 
 def random_sources(k: int, obs_dim: int, d: int, hidden: list[int], activation: str, output: str,
-                   low=None, high=None, seed: int = 0) -> list[SourceActor]:
+                   low=None, high=None, seed: int = 0, obs_stats: bool = True) -> list[SourceActor]:
     rng = np.random.default_rng(seed)
     sizes = [obs_dim, *hidden, d]
     out = []
@@ -40,8 +41,8 @@ def random_sources(k: int, obs_dim: int, d: int, hidden: list[int], activation: 
         w = [(rng.normal(size=(sizes[i + 1], sizes[i])) / np.sqrt(sizes[i])).astype(np.float32)
              for i in range(len(sizes) - 1)]
         b = [np.zeros(sizes[i + 1], np.float32) for i in range(len(sizes) - 1)]
-        out.append(SourceActor(w, b, activation, output, obs_mean=rng.normal(size=obs_dim),
-                               obs_var=rng.uniform(0.5, 2, size=obs_dim), action_low=low, action_high=high))
+        mean, var = (rng.normal(size=obs_dim), rng.uniform(0.5, 2, size=obs_dim)) if obs_stats else (None, None)
+        out.append(SourceActor(w, b, activation, output, obs_mean=mean, obs_var=var, action_low=low, action_high=high))
     return out
 
 
@@ -50,11 +51,15 @@ def sources_for(family_name: str, k: int) -> SourceBank:
     cfg = resolve(family)
     env = family.make({p.name: (p.low + p.high) / 2 for p in family.params})
     obs_dim = env.observation_space.shape[0]
+    # like the zoo's sources of this env: observation statistics only where its preset normalises
+    stats = cfg.normalize_obs
     if hasattr(env.action_space, "n"):
-        return SourceBank(random_sources(k, obs_dim, int(env.action_space.n), cfg.net_arch, cfg.activation, "argmax"))
+        return SourceBank(random_sources(k, obs_dim, int(env.action_space.n), cfg.net_arch, cfg.activation, "argmax",
+                                         obs_stats=stats))
     low, high = env.action_space.low.astype(np.float32), env.action_space.high.astype(np.float32)
     output = "tanh" if cfg.algorithm == "sac" else "clip"
-    return SourceBank(random_sources(k, obs_dim, len(low), cfg.net_arch, cfg.activation, output, low, high))
+    return SourceBank(random_sources(k, obs_dim, len(low), cfg.net_arch, cfg.activation, output, low, high,
+                                     obs_stats=stats))
 
 
 def train_speed(family_name: str, k: int, steps: int) -> float:
@@ -99,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--envs", default="cartpole,hopper")
     ap.add_argument("--k", default="1,4,16,64")
-    ap.add_argument("--reps", type=int, default=2)
+    ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--steps", type=int, default=None, help="env steps per run (default per env)")
     ap.add_argument("--json", default=None, help="also write the results to this file")
     args = ap.parse_args(argv)
@@ -108,15 +113,19 @@ def main(argv: list[str] | None = None) -> int:
     results = {"training": [], "inference": []}
     for env in args.envs.split(","):
         steps = args.steps or STEPS[env]
-        speeds: dict[int, list[float]] = {k: [] for k in [0, *ks]}
+        configs = [0, *ks]
+        speeds: dict[int, list[float]] = {k: [] for k in configs}
         for rep in range(args.reps):
-            for k in speeds:
+            # the order rotates every repetition, so no configuration always runs first or last
+            for k in configs[rep % len(configs):] + configs[:rep % len(configs)]:
                 speeds[k].append(train_speed(env, k, steps))
                 print(f"{env} rep {rep} K={k}: {speeds[k][-1]:,.0f} steps/s", file=sys.stderr)
-        base = statistics.median(speeds[0])
         for k, v in speeds.items():
+            # ratio per repetition (runs minutes apart, not a whole benchmark apart), then the median
+            ratios = [x / b for x, b in zip(v, speeds[0])]
             results["training"].append({"env": env, "K": k, "method": "mlp" if k == 0 else "multipolar",
-                                        "steps_per_s": statistics.median(v), "ratio": statistics.median(v) / base,
+                                        "steps_per_s": statistics.median(v), "ratio": statistics.median(ratios),
+                                        "ratio_min": min(ratios), "ratio_max": max(ratios),
                                         "runs": [round(x, 1) for x in v]})
         for batch in (1, 1024):
             mlp = inference_speed(env, 0, batch)
@@ -125,10 +134,12 @@ def main(argv: list[str] | None = None) -> int:
                 results["inference"].append({"env": env, "K": k, "batch": batch, "actions_per_s": v,
                                              "mlp_actions_per_s": mlp, "ratio": v / mlp})
 
-    print("\ntraining throughput (env steps/s, median of runs; ratio = MULTIPOLAR / plain PPO)")
-    print(f"{'env':<18}{'method':<14}{'K':>4}{'steps/s':>12}{'ratio':>8}")
+    print("\ntraining throughput (env steps/s, median of runs; ratio = MULTIPOLAR / plain PPO in the same")
+    print("repetition, median and range over repetitions)")
+    print(f"{'env':<18}{'method':<14}{'K':>4}{'steps/s':>12}{'ratio':>8}{'range':>16}")
     for r in results["training"]:
-        print(f"{r['env']:<18}{r['method']:<14}{r['K']:>4}{r['steps_per_s']:>12,.0f}{r['ratio']:>8.3f}")
+        print(f"{r['env']:<18}{r['method']:<14}{r['K']:>4}{r['steps_per_s']:>12,.0f}{r['ratio']:>8.3f}"
+              f"{r['ratio_min']:>8.3f}-{r['ratio_max']:.3f}")
     print("\ninference of a trained target (sources + policy) vs one MLP of the same size (actions/s)")
     print(f"{'env':<18}{'K':>4}{'batch':>7}{'target':>14}{'MLP':>14}{'ratio':>8}")
     for r in results["inference"]:

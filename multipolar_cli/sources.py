@@ -207,9 +207,12 @@ class SourceActions(VecEnvWrapper):
     def step_wait(self):
         obs, rewards, dones, infos = self.venv.step_wait()
         done_idx = [i for i in np.flatnonzero(dones) if "terminal_observation" in infos[i]]
-        if done_idx:  # SAC's replay and PPO's bootstrap need A at the true last state too
-            last = np.stack([infos[i]["terminal_observation"] for i in done_idx])
-            last_a = self.bank(last)
-            for j, i in enumerate(done_idx):
-                infos[i]["terminal_observation"] = {"obs": last[j], "sources": last_a[j]}
-        return {"obs": obs, "sources": self.bank(obs)}, rewards, dones, infos
+        if not done_idx:
+            return {"obs": obs, "sources": self.bank(obs)}, rewards, dones, infos
+        # SAC's replay and PPO's bootstrap need A at the true last states too: one forward for all rows
+        last = np.stack([infos[i]["terminal_observation"] for i in done_idx])
+        a = self.bank(np.concatenate([obs.reshape(len(obs), -1), last.reshape(len(last), -1)]))
+        n = len(obs)
+        for j, i in enumerate(done_idx):
+            infos[i]["terminal_observation"] = {"obs": last[j], "sources": a[n + j]}
+        return {"obs": obs, "sources": a[:n]}, rewards, dones, infos

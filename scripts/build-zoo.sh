@@ -20,9 +20,9 @@ for f in "${families[@]}"; do
     hopper)  # PPO at ~1,400 steps/s: 1M of the paper's 2M steps (recorded in each entry's metadata)
       $M sample-envs hopper -n 8 --seed 0 -o zoo/instances/hopper.json
       $M train-source --instances zoo/instances/hopper.json --ids 0-3 --seeds 1 --timesteps 1000000 --zoo zoo -j 2 --overwrite ;;
-    ant)  # PPO at ~850 steps/s: 1M of the paper's 2M steps
+    ant)  # PPO at ~800 steps/s: 500K of the paper's 2M steps (recorded in each entry's metadata)
       $M sample-envs ant -n 8 --seed 0 -o zoo/instances/ant.json
-      $M train-source --instances zoo/instances/ant.json --ids 0-3 --seeds 1 --timesteps 1000000 --zoo zoo -j 2 --overwrite ;;
+      $M train-source --instances zoo/instances/ant.json --ids 0-3 --seeds 1 --timesteps 500000 --zoo zoo -j 2 --overwrite ;;
     pendulum-swingup)  # the paper's 2M PPO steps
       $M sample-envs pendulum-swingup -n 8 --seed 0 -o zoo/instances/pendulum-swingup.json
       $M train-source --instances zoo/instances/pendulum-swingup.json --ids 0-3 --seeds 1 --timesteps 2000000 --zoo zoo -j 2 --overwrite ;;
