@@ -300,3 +300,21 @@ def test_policy_refuses_sources_of_another_action_size(rng):
     venv = SourceActions(make_vec_env("CartPole-v1", n_envs=1, seed=0, vec_env_cls=DummyVecEnv), bank)
     with pytest.raises(ValueError, match="sources give 3 actions, the env takes 2"):
         PPO(MultipolarPolicy, venv)
+
+
+def test_every_shipped_zoo_entry_passes_the_full_check():
+    """The shipped zoo: each file loads (hash, metadata, architecture) and has its instance file."""
+    from multipolar_cli.instances import read
+    from multipolar_cli.zoo import Zoo, shipped_zoo
+
+    zoo = Zoo(shipped_zoo())
+    ids = zoo.ids()
+    families = {}
+    for entry_id in ids:
+        entry = zoo.load(entry_id)
+        families.setdefault(entry.meta.family, []).append(entry)
+    assert {"cartpole", "acrobot", "lunarlander", "hopper", "ant", "pendulum-swingup"} <= set(families)
+    for family, entries in families.items():
+        instances = read(shipped_zoo() / "instances" / f"{family}.json")
+        for e in entries:
+            assert instances.get(e.meta.instance.id).params == pytest.approx(e.meta.instance.params)
