@@ -3,9 +3,10 @@
     .venv/bin/python benchmarks/throughput.py                 # CartPole and Hopper, K = 1, 4, 16, 64
     .venv/bin/python benchmarks/throughput.py --envs cartpole --reps 3 --json out.json
 
-Runs alternate (plain, K=1, K=4, ... then again) so that machine drift hits all of them alike; each
-ratio is taken within a repetition, then the median over repetitions. Every run uses the env's paper preset, identical for plain
-PPO (`MlpPolicy`) and MULTIPOLAR (`multipolar transfer`'s own code path), one torch thread.
+Runs alternate (plain, K=1, K=4, ..., the order rotating every repetition) so that machine drift
+hits all of them alike; each ratio is taken within a repetition, then the median over repetitions.
+Every run uses the env's paper preset, identical for plain PPO (`MlpPolicy`) and MULTIPOLAR
+(`multipolar transfer`'s own code path), one torch thread.
 Source policies are random MLPs of the zoo's architecture, with observation statistics where the
 env's preset normalises (as the zoo's): speed does not depend on their skill.
 Also measured: inference of a trained target alone (sources + policy, deterministic action from a
@@ -51,8 +52,7 @@ def sources_for(family_name: str, k: int) -> SourceBank:
     cfg = resolve(family)
     env = family.make({p.name: (p.low + p.high) / 2 for p in family.params})
     obs_dim = env.observation_space.shape[0]
-    # like the zoo's sources of this env: observation statistics only where its preset normalises
-    stats = cfg.normalize_obs
+    stats = cfg.normalize_obs  # like the zoo's sources: observation statistics only where the preset normalises
     if hasattr(env.action_space, "n"):
         return SourceBank(random_sources(k, obs_dim, int(env.action_space.n), cfg.net_arch, cfg.activation, "argmax",
                                          obs_stats=stats))

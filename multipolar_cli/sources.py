@@ -211,7 +211,7 @@ class SourceActions(VecEnvWrapper):
             return {"obs": obs, "sources": self.bank(obs)}, rewards, dones, infos
         # SAC's replay and PPO's bootstrap need A at the true last states too: one forward for all rows
         last = np.stack([infos[i]["terminal_observation"] for i in done_idx])
-        a = self.bank(np.concatenate([obs.reshape(len(obs), -1), last.reshape(len(last), -1)]))
+        a = self.bank(np.concatenate([obs, last]))
         n = len(obs)
         for j, i in enumerate(done_idx):
             infos[i]["terminal_observation"] = {"obs": last[j], "sources": a[n + j]}

@@ -305,7 +305,7 @@ def test_policy_refuses_sources_of_another_action_size(rng):
 def test_every_shipped_zoo_entry_passes_the_full_check():
     """The shipped zoo: each file loads (hash, metadata, architecture) and has its instance file."""
     from multipolar_cli.instances import read
-    from multipolar_cli.zoo import Zoo, shipped_zoo
+    from multipolar_cli.zoo import shipped_zoo
 
     zoo = Zoo(shipped_zoo())
     ids = zoo.ids()
