@@ -53,9 +53,21 @@ def make_venv(family: EnvFamily, params: dict[str, float], cfg: TrainConfig, see
     return venv
 
 
+def optimizer_kwargs(algorithm: str) -> dict[str, Any]:
+    """SB3's default Adam settings (eps 1e-5 for PPO), with the multi-tensor ("foreach") update.
+
+    The same arithmetic, bitwise (tests/test_policy.py), but a few kernel calls per step instead of
+    ~15 per parameter tensor: on CPU torch defaults to the per-tensor loop, whose call overhead is a
+    large share of a PPO update of these small networks (benchmarks/throughput.py). Every method
+    gets it, `mlp` included, so comparisons between methods stay like for like.
+    """
+    return {"eps": 1e-5, "foreach": True} if algorithm == "ppo" else {"foreach": True}
+
+
 def build_model(cfg: TrainConfig, venv: VecEnv, seed: int, method: str = "mlp") -> BaseAlgorithm:
     """PPO or SAC per the config; `mlp` is SB3's MlpPolicy, the others a MULTIPOLAR policy."""
-    policy_kwargs: dict[str, Any] = {"net_arch": list(cfg.net_arch), "activation_fn": ACTIVATIONS[cfg.activation]}
+    policy_kwargs: dict[str, Any] = {"net_arch": list(cfg.net_arch), "activation_fn": ACTIVATIONS[cfg.activation],
+                                     "optimizer_kwargs": optimizer_kwargs(cfg.algorithm)}
     algo, transfer_policy = (PPO, MultipolarPolicy) if cfg.algorithm == "ppo" else (SAC, MultipolarSACPolicy)
     policy: Any = "MlpPolicy"
     if method != "mlp":

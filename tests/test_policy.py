@@ -104,3 +104,38 @@ def test_critic_does_not_see_source_actions(rng):
         assert th.equal(model.policy.predict_values(t), model.policy.predict_values(flipped))
         assert not th.equal(model.policy.get_distribution(t).distribution.logits,
                             model.policy.get_distribution(flipped).distribution.logits)
+
+
+
+@pytest.mark.parametrize("family_name,method,overrides", [
+    ("cartpole", "multipolar", {"n_envs": 2, "n_steps": 32, "batch_size": 32}),
+    ("lunarlander", "multipolar", {"learning_starts": 32, "batch_size": 32}),
+])
+def test_foreach_adam_trains_bitwise_like_sb3_default(rng, monkeypatch, family_name, method, overrides):
+    # our optimizer setting is a speed-up only: same seed, same weights as with SB3's default Adam
+    from multipolar_cli import training
+    from multipolar_cli.config import resolve
+    from multipolar_cli.envs import get_family
+
+    family = get_family(family_name)
+    cfg = resolve(family, overrides, 128)
+    params = {p.name: (p.low + p.high) / 2 for p in family.params}
+    output = "argmax" if family_name == "cartpole" else "clip"
+    bank = SourceBank([random_actor(rng, obs_dim=family.make(params).observation_space.shape[0], d=2, output=output)
+                       for _ in range(2)])
+
+    def trained() -> tuple[th.Tensor, list]:
+        model = training.build_model(cfg, training.make_venv(family, params, cfg, seed=0, bank=bank), 0, method)
+        optimizers = [model.policy.optimizer] if cfg.algorithm == "ppo" else [model.actor.optimizer,
+                                                                             model.critic.optimizer]
+        model.learn(128)
+        return th.cat([p.detach().flatten() for p in model.policy.parameters()]), optimizers
+
+    ours, opts = trained()
+    assert all(o.param_groups[0]["foreach"] for o in opts)
+    sb3_default = {"ppo": {"eps": 1e-5}, "sac": {}}[cfg.algorithm]
+    monkeypatch.setattr(training, "optimizer_kwargs", lambda algorithm: dict(sb3_default))
+    reference, ref_opts = trained()
+    assert not any(o.param_groups[0]["foreach"] for o in ref_opts)
+    assert [o.param_groups[0]["eps"] for o in opts] == [o.param_groups[0]["eps"] for o in ref_opts]
+    assert th.equal(ours, reference)
