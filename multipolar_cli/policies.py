@@ -94,7 +94,7 @@ class SourcePassthroughMlp(nn.Module):
 
     def forward_actor(self, features: Features) -> tuple[tuple[th.Tensor, ...], th.Tensor]:
         s, a = features
-        return self.policy_net(s), a
+        return tuple(net(s) for net in self.policy_net.nets), a  # PolicyBranches.forward, one call less per step
 
     def forward_critic(self, features: Features) -> th.Tensor:
         return self.value_net(features[0])

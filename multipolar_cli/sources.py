@@ -95,7 +95,8 @@ class _StackedMLP:
     """G same-shaped sources, weights stacked to (G, in, out): one batched matmul per layer.
 
     NumPy rather than torch: at these sizes (a few envs, 64-unit layers) per-call overhead
-    dominates, and NumPy's is several times smaller (benchmarks/throughput.py).
+    dominates, and NumPy's is several times smaller (benchmarks/throughput.py). For the same
+    reason every step works in place on contiguous arrays: each extra pass costs ~10 us at K=64.
     """
 
     def __init__(self, sources: Sequence[SourceActor]):
@@ -108,7 +109,8 @@ class _StackedMLP:
         # without per-source statistics every source reads the same input: layer 1 is one GEMM
         self.w1_joint = np.ascontiguousarray(np.concatenate([s.weights[0].T for s in sources], axis=1),
                                              dtype=np.float32)
-        self.activation = np.tanh if s0.activation == "tanh" else (lambda x: np.maximum(x, 0, out=x))
+        self.b1_joint = np.concatenate([s.biases[0] for s in sources]).astype(np.float32)
+        self.relu = s0.activation == "relu"
         self.output = s0.output
         self.action_dim = s0.action_dim
         self.hidden0 = s0.weights[0].shape[0]
@@ -128,24 +130,31 @@ class _StackedMLP:
             self.low = np.stack([s.action_low for s in sources]).astype(np.float32)[:, None, :]
             self.high = np.stack([s.action_high for s in sources]).astype(np.float32)[:, None, :]
 
+    def _activate(self, h: np.ndarray) -> np.ndarray:
+        return np.maximum(h, 0, out=h) if self.relu else np.tanh(h, out=h)
+
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        """(N, obs_dim) raw observations -> (G, N, D) actions."""
+        """(N, obs_dim) raw observations -> (N, G, D) actions."""
         if self.normalized:  # each source sees the observation normalised with its own statistics
-            h = np.matmul(normalize_obs(obs[None], self.mean, self.std, self.clip), self.weights[0])
+            z = obs[None] - self.mean  # float64, as VecNormalize computes it
+            z /= self.std
+            np.clip(z, -self.clip, self.clip, out=z)
+            h = np.matmul(z.astype(np.float32), self.weights[0])
         else:
-            x = obs.astype(np.float32, copy=False)
-            h = (x @ self.w1_joint).reshape(len(obs), self.n, self.hidden0).transpose(1, 0, 2)
+            # (N, G*H) -> (G, N, H); the activation below makes it contiguous
+            h = (obs.astype(np.float32, copy=False) @ self.w1_joint).reshape(len(obs), self.n, self.hidden0)
+            h = h.transpose(1, 0, 2)
         h += self.biases[0]
         for w, b in zip(self.weights[1:], self.biases[1:]):
-            h = self.activation(h)
-            h = np.matmul(h, w)
+            h = np.matmul(self._activate(np.ascontiguousarray(h)), w)
             h += b
         if self.output == "argmax":
-            return self.eye[h.argmax(-1)]
+            return self.eye[h.argmax(-1).T]  # one-hot, built directly in (N, G, D) order
         if self.output == "clip":
-            return np.clip(h, self.low, self.high)
-        # SAC: tanh squashing, then SB3's unscale_action to the env's bounds
-        return self.low + 0.5 * (np.tanh(h) + 1.0) * (self.high - self.low)
+            h = np.clip(h, self.low, self.high, out=h)
+        else:  # SAC: tanh squashing, then SB3's unscale_action to the env's bounds
+            h = self.low + 0.5 * (np.tanh(h, out=h) + 1.0) * (self.high - self.low)
+        return np.ascontiguousarray(h.transpose(1, 0, 2))
 
 
 class SourceBank:
@@ -165,12 +174,13 @@ class SourceBank:
         self._groups = [(np.asarray(idx), _StackedMLP([sources[k] for k in idx])) for idx in groups.values()]
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        obs = np.asarray(obs).reshape(-1, self.obs_dim)
+        if not (isinstance(obs, np.ndarray) and obs.ndim == 2):
+            obs = np.asarray(obs).reshape(-1, self.obs_dim)
         if len(self._groups) == 1:
-            return np.ascontiguousarray(self._groups[0][1](obs).transpose(1, 0, 2))
+            return self._groups[0][1](obs)
         out = np.empty((obs.shape[0], self.n_sources, self.action_dim), dtype=np.float32)
         for idx, mlp in self._groups:
-            out[:, idx, :] = mlp(obs).transpose(1, 0, 2)
+            out[:, idx, :] = mlp(obs)
         return out
 
 
@@ -206,7 +216,7 @@ class SourceActions(VecEnvWrapper):
 
     def step_wait(self):
         obs, rewards, dones, infos = self.venv.step_wait()
-        done_idx = [i for i in np.flatnonzero(dones) if "terminal_observation" in infos[i]]
+        done_idx = [i for i in np.flatnonzero(dones) if "terminal_observation" in infos[i]] if dones.any() else ()
         if not done_idx:
             return {"obs": obs, "sources": self.bank(obs)}, rewards, dones, infos
         # SAC's replay and PPO's bootstrap need A at the true last states too: one forward for all rows
