@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import torch as th
+from gymnasium import spaces
 from safetensors import safe_open
 from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 from stable_baselines3.sac.policies import SACPolicy
@@ -53,9 +54,23 @@ class Target:
         if self.obs_mean is not None:  # the target's own statistics
             x = normalize_obs(raw, self.obs_mean, np.sqrt(self.obs_var + self.obs_epsilon), self.obs_clip)
         policy_obs = x if self.bank is None else {"obs": x, "sources": self.bank(raw)}
-        with th.no_grad():
-            action, _ = self.policy.predict(policy_obs, deterministic=True)
+        action = deterministic_action(self.policy, policy_obs)
         return action[0] if single else action
+
+
+def deterministic_action(policy: BasePolicy, obs: np.ndarray | dict[str, np.ndarray]) -> np.ndarray:
+    """What `policy.predict(obs, deterministic=True)` returns, minus its per-call checks and the
+    distribution object it builds: the argmax of the logits, the clipped Gaussian mean, or SAC's
+    squashed mean. At batch 1 that bookkeeping is most of an action's cost (benchmarks/throughput.py)."""
+    with th.no_grad():
+        t = {k: th.from_numpy(v) for k, v in obs.items()} if isinstance(obs, dict) else th.from_numpy(obs)
+        if isinstance(policy, SACPolicy):
+            return policy.unscale_action(policy.actor(t, deterministic=True).numpy())
+        f = policy.action_net(policy.mlp_extractor.forward_actor(policy.extract_features(t))).numpy()
+    space = policy.action_space
+    if isinstance(space, spaces.Discrete):
+        return f.argmax(axis=1)
+    return np.clip(f, space.low, space.high)
 
 
 def load_target(run_dir: str | Path, zoo: str | Path | None = None) -> Target:

@@ -23,6 +23,8 @@ CASES = [
     ("acrobot", "a2t", {"n_envs": 2, "n_steps": 64, "batch_size": 64}, 256),  # VecNormalize statistics
     ("lunarlander", "multipolar", {"learning_starts": 20}, 80),  # SAC
     ("cartpole", "mlp", {"n_envs": 2, "n_steps": 32, "batch_size": 64}, 128),
+    ("pendulum-swingup", "multipolar", {"n_envs": 2, "n_steps": 32, "batch_size": 64}, 128),  # Gaussian mean
+    ("lunarlander", "mlp", {"learning_starts": 20}, 60),
 ]
 
 
@@ -32,8 +34,9 @@ def test_reloaded_target_acts_as_the_trained_model(tmp_path, rng, monkeypatch, e
     params = {p.name: p.low + 0.3 * (p.high - p.low) for p in family.params}
     probe = family.make(params)
     obs_dim = probe.observation_space.shape[0]
-    d = 2 if env == "lunarlander" else probe.action_space.n
-    output = "tanh" if env == "lunarlander" else "argmax"
+    box = hasattr(probe.action_space, "low")
+    d = probe.action_space.shape[0] if box else probe.action_space.n
+    output = ("tanh" if family.algorithm == "sac" else "clip") if box else "argmax"
     zoo = tmp_path / "zoo"
     cfg = resolve(family, overrides, steps)
     ids = []
