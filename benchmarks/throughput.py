@@ -6,7 +6,9 @@
 Runs alternate (plain, K=1, K=4, ..., the order rotating every repetition) so that machine drift
 hits all of them alike; each ratio is taken within a repetition, then the median over repetitions.
 Every run uses the env's paper preset, identical for plain PPO (`MlpPolicy`) and MULTIPOLAR
-(`multipolar transfer`'s own code path), one torch thread.
+(`multipolar transfer`'s own code path), one torch thread. Both use the optimizer setting every
+`multipolar` run uses (Adam's multi-tensor update, bitwise the same as SB3's default); one more row,
+"sb3-default", is plain PPO with SB3's own default optimizer, to show what that setting buys.
 Source policies are random MLPs of the zoo's architecture, with observation statistics where the
 env's preset normalises (as the zoo's): speed does not depend on their skill.
 Also measured: inference of a trained target alone (sources + policy, deterministic action from a
@@ -27,6 +29,7 @@ from multipolar_cli.config import resolve
 from multipolar_cli.envs import get_family
 from multipolar_cli.runner import set_threads
 from multipolar_cli.sources import SourceActor, SourceBank
+from multipolar_cli.target import Target
 from multipolar_cli.training import build_model, make_venv
 
 STEPS = {"cartpole": 20_480, "acrobot": 16_384, "hopper": 16_384, "ant": 16_384, "pendulum-swingup": 32_768,
@@ -62,14 +65,20 @@ def sources_for(family_name: str, k: int) -> SourceBank:
                                      obs_stats=stats))
 
 
+SB3_DEFAULT = -1  # plain PPO exactly as SB3 ships it (its default optimizer settings)
+
+
 def train_speed(family_name: str, k: int, steps: int) -> float:
     """Env steps per second of one training run (model built outside the timed part)."""
     family = get_family(family_name)
     cfg = resolve(family, timesteps=steps)
     params = {p.name: (p.low + p.high) / 2 for p in family.params}
-    bank = sources_for(family_name, k) if k else None
+    bank = sources_for(family_name, k) if k > 0 else None
     venv = make_venv(family, params, cfg, seed=0, bank=bank)
-    model = build_model(cfg, venv, seed=0, method="multipolar" if k else "mlp")
+    if k == SB3_DEFAULT:
+        model = sb3_as_shipped(cfg, venv)
+    else:
+        model = build_model(cfg, venv, seed=0, method="multipolar" if k else "mlp")
     t0 = time.perf_counter()
     model.learn(steps)
     elapsed = time.perf_counter() - t0
@@ -77,8 +86,20 @@ def train_speed(family_name: str, k: int, steps: int) -> float:
     return model.num_timesteps / elapsed
 
 
+def sb3_as_shipped(cfg, venv):
+    """SB3's PPO/SAC with MlpPolicy and nothing of ours: the preset's hyperparameters, SB3's defaults."""
+    from stable_baselines3 import PPO, SAC
+
+    from multipolar_cli.config import ACTIVATIONS
+
+    algo = PPO if cfg.algorithm == "ppo" else SAC
+    return algo("MlpPolicy", venv, seed=0, device="cpu", verbose=0, **cfg.sb3_kwargs(),
+                policy_kwargs={"net_arch": list(cfg.net_arch), "activation_fn": ACTIVATIONS[cfg.activation]})
+
+
 def inference_speed(family_name: str, k: int, batch: int, seconds: float = 1.0) -> float:
-    """Deterministic actions per second from raw observations: sources + policy (k > 0), or one MLP."""
+    """Deterministic actions per second from raw observations, as a loaded target gives them
+    (`Target.act`: its normalisation, the sources (k > 0), the policy), or one MLP (k = 0)."""
     family = get_family(family_name)
     cfg = resolve(family, timesteps=1000).model_copy(update={"n_envs": 1})
     params = {p.name: (p.low + p.high) / 2 for p in family.params}
@@ -86,18 +107,19 @@ def inference_speed(family_name: str, k: int, batch: int, seconds: float = 1.0) 
     venv = make_venv(family, params, cfg, seed=0, bank=bank)
     model = build_model(cfg, venv, seed=0, method="multipolar" if k else "mlp")
     obs_dim = venv.observation_space["obs"].shape[0] if k else venv.observation_space.shape[0]
+    stats = (np.zeros(obs_dim), np.ones(obs_dim)) if cfg.normalize_obs else (None, None)
+    target = Target(family, {}, model.policy, bank, *stats)
     raw = np.random.default_rng(0).normal(size=(batch, obs_dim)).astype(np.float32)
-
-    def act():
-        obs = {"obs": raw, "sources": bank(raw)} if k else raw
-        return model.predict(obs, deterministic=True)[0]
-
-    act()
+    target.act(raw)
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
-        act()
+        target.act(raw)
         n += 1
     return n * batch / (time.perf_counter() - t0)
+
+
+def name(k: int) -> str:
+    return "sb3-default" if k == SB3_DEFAULT else "mlp" if k == 0 else "multipolar"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -113,17 +135,17 @@ def main(argv: list[str] | None = None) -> int:
     results = {"training": [], "inference": []}
     for env in args.envs.split(","):
         steps = args.steps or STEPS[env]
-        configs = [0, *ks]
+        configs = [SB3_DEFAULT, 0, *ks]
         speeds: dict[int, list[float]] = {k: [] for k in configs}
         for rep in range(args.reps):
             # the order rotates every repetition, so no configuration always runs first or last
             for k in configs[rep % len(configs):] + configs[:rep % len(configs)]:
                 speeds[k].append(train_speed(env, k, steps))
-                print(f"{env} rep {rep} K={k}: {speeds[k][-1]:,.0f} steps/s", file=sys.stderr)
+                print(f"{env} rep {rep} {name(k)}: {speeds[k][-1]:,.0f} steps/s", file=sys.stderr)
         for k, v in speeds.items():
             # ratio per repetition (runs minutes apart, not a whole benchmark apart), then the median
             ratios = [x / b for x, b in zip(v, speeds[0])]
-            results["training"].append({"env": env, "K": k, "method": "mlp" if k == 0 else "multipolar",
+            results["training"].append({"env": env, "K": max(k, 0), "method": name(k),
                                         "steps_per_s": statistics.median(v), "ratio": statistics.median(ratios),
                                         "ratio_min": min(ratios), "ratio_max": max(ratios),
                                         "runs": [round(x, 1) for x in v]})
@@ -134,8 +156,9 @@ def main(argv: list[str] | None = None) -> int:
                 results["inference"].append({"env": env, "K": k, "batch": batch, "actions_per_s": v,
                                              "mlp_actions_per_s": mlp, "ratio": v / mlp})
 
-    print("\ntraining throughput (env steps/s, median of runs; ratio = MULTIPOLAR / plain PPO in the same")
-    print("repetition, median and range over repetitions)")
+    print("\ntraining throughput (env steps/s, median of runs; ratio = this / plain PPO in the same")
+    print("repetition, median and range over repetitions). mlp = plain SB3 PPO MlpPolicy with the optimizer")
+    print("setting of every multipolar run, the reference; sb3-default = the same with SB3's default optimizer")
     print(f"{'env':<18}{'method':<14}{'K':>4}{'steps/s':>12}{'ratio':>8}{'range':>16}")
     for r in results["training"]:
         print(f"{r['env']:<18}{r['method']:<14}{r['K']:>4}{r['steps_per_s']:>12,.0f}{r['ratio']:>8.3f}"
