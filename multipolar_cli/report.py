@@ -13,14 +13,14 @@ import json
 import math
 import os
 import warnings
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from safetensors import SafetensorError, safe_open
-from scipy import stats
 
 from multipolar_cli.errors import UserError
 
@@ -50,19 +50,43 @@ def run_score(timesteps: np.ndarray, returns: np.ndarray, at: int) -> float:
 def bootstrap_ci(values: Sequence[float], n_resamples: int = 10_000, confidence: float = 0.95,
                  seed: int = 0) -> tuple[float, float, float]:
     """(mean, lo, hi): mean with its pivotal bootstrap confidence interval (scipy, method="basic")."""
-    x = np.asarray(values, dtype=np.float64)
-    m = float(x.mean())
-    if x.size < 2:
-        return m, math.nan, math.nan
-    if np.ptp(x) == 0:
-        return m, m, m
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
+    return bootstrap_cis([values], n_resamples, confidence, seed)[0]
+
+
+# Many CIs at once: a list of samples -> one (mean, lo, hi) each; `summarize` accepts any such function
+# (e.g. `multipolar_cli.ci_worker.CIWorker`, the same computation in another process).
+CIFunction = Callable[[Sequence[Sequence[float]], int, float, int], list[tuple[float, float, float]]]
+
+
+def bootstrap_cis(samples: Sequence[Sequence[float]], n_resamples: int = 10_000, confidence: float = 0.95,
+                  seed: int = 0, threads: int | None = None) -> list[tuple[float, float, float]]:
+    """`bootstrap_ci` of each sample, each with its own generator seeded `seed` (so the same numbers
+    whatever the order or the threads), up to `threads` at a time (default: one per core, at most 8,
+    as each holds ~16 MB of resamples)."""
+    from scipy import stats  # ~1 s to import: only when a CI is computed
+
+    def one(values: Sequence[float]) -> tuple[float, float, float]:
+        x = np.asarray(values, dtype=np.float64)
+        m = float(x.mean())
+        if x.size < 2:
+            return m, math.nan, math.nan
+        if np.ptp(x) == 0:
+            return m, m, m
         # batches of ~1e6 resampled values stay in cache: 5-8x faster than one 1e8 block
         res = stats.bootstrap((x,), np.mean, n_resamples=n_resamples, confidence_level=confidence,
                               method="basic", vectorized=True, batch=max(1, 1_000_000 // x.size),
                               rng=np.random.default_rng(seed))
-    return m, float(res.confidence_interval.low), float(res.confidence_interval.high)
+        return m, float(res.confidence_interval.low), float(res.confidence_interval.high)
+
+    # catch_warnings swaps process-wide state, so it is entered once here, never inside the threads
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        threads = min(threads if threads is not None else os.cpu_count() or 1, 8, len(samples))
+        if threads < 2:
+            return [one(s) for s in samples]
+        # numpy releases the GIL while drawing, gathering and averaging resamples: threads use the cores
+        with ThreadPoolExecutor(threads) as pool:
+            return list(pool.map(one, samples))
 
 
 def load_runs(root: str | Path, unreadable: list[str] | None = None) -> list[Run]:
@@ -130,24 +154,27 @@ def _method_key(method: str) -> tuple[int, str]:
 
 
 def summarize(runs: Iterable[Run], at: Sequence[int], n_resamples: int = 10_000, confidence: float = 0.95,
-              seed: int = 0) -> list[dict[str, Any]]:
+              seed: int = 0, cis: CIFunction = bootstrap_cis) -> list[dict[str, Any]]:
     """One row per (env, method, K) group and budget: mean, lo, hi, n_runs (the runs that trained at
-    least that many steps and finished an episode by then)."""
+    least that many steps and finished an episode by then). `cis` computes the intervals."""
     groups: dict[tuple[str, str, int], list[Run]] = {}
     for run in runs:
         groups.setdefault((run.env, run.method, run.k), []).append(run)
-    rows = []
+    rows, samples = [], []
     for env, method, k in sorted(groups, key=lambda g: (g[0], _method_key(g[1]), g[2])):
         members = groups[(env, method, k)]
         for n in at:
             reached = [r for r in members if r.trained_steps is None or r.trained_steps >= n]
             scores = [s for r in reached if not math.isnan(s := run_score(r.timesteps, r.returns, n))]
             if scores:
-                mean, lo, hi = bootstrap_ci(scores, n_resamples, confidence, seed)
-            else:
-                mean = lo = hi = math.nan
+                samples.append(scores)
             rows.append({"env": env, "method": method, "K": k, "at": int(n),
-                         "mean": mean, "lo": lo, "hi": hi, "n_runs": len(scores)})
+                         "mean": math.nan, "lo": math.nan, "hi": math.nan, "n_runs": len(scores)})
+    # every group's scores first, then all their CIs in one call, which may run them side by side
+    scored = iter(cis(samples, n_resamples, confidence, seed) if samples else [])
+    for row in rows:
+        if row["n_runs"]:
+            row["mean"], row["lo"], row["hi"] = next(scored)
     return rows
 
 

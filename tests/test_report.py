@@ -166,3 +166,13 @@ def test_budgets_beyond_a_run_are_not_scored_and_mixed_configs_are_flagged(tmp_p
     assert rows[100_000]["n_runs"] == 1  # the 50K run does not count at 100K
     assert rows[100_000]["mean"] == pytest.approx(np.mean(np.arange(10, 101, 10)))
     assert mixed_groups(runs) == ["cartpole mlp"]
+
+
+def test_cis_side_by_side_match_one_at_a_time(rng):
+    from multipolar_cli.report import bootstrap_cis
+
+    samples = [rng.normal(50, 10, size=n).tolist() for n in (30, 7, 1, 200)] + [[4.0, 4.0]]
+    one_by_one = [bootstrap_ci(s, 2_000, 0.9, 7) for s in samples]
+    np.testing.assert_array_equal(bootstrap_cis(samples, 2_000, 0.9, 7, threads=1), one_by_one)
+    np.testing.assert_array_equal(bootstrap_cis(samples, 2_000, 0.9, 7, threads=3), one_by_one)
+
