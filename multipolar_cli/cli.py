@@ -485,7 +485,7 @@ def report(
 
     Example: multipolar report runs --at 50000,100000 --format markdown --plot curves.png
     """
-    from multipolar_cli import report as rep
+    from multipolar_cli.ci_worker import CIWorker
     from multipolar_cli.errors import UserError
 
     budgets = parse_ints(at, "--at")
@@ -498,14 +498,17 @@ def report(
     if not 0 < confidence < 1:
         raise UserError("--confidence must be between 0 and 1")
     unreadable: list[str] = []
-    loaded = rep.load_runs(runs, unreadable)
-    if unreadable:
-        err.print(f"warning: skipped {len(unreadable)} unreadable run folder(s), e.g. {unreadable[0]}",
-                  markup=False, highlight=False)
-    for group in rep.mixed_groups(loaded):
-        err.print(f"warning: {group} pools runs with different hyperparameters, budgets or instance files",
-                  markup=False, highlight=False)
-    rows = rep.summarize(loaded, budgets, resamples, confidence, seed)
+    with CIWorker() as cis:  # imports scipy.stats in another process while this one reads the runs
+        from multipolar_cli import report as rep
+
+        loaded = rep.load_runs(runs, unreadable)
+        if unreadable:
+            err.print(f"warning: skipped {len(unreadable)} unreadable run folder(s), e.g. {unreadable[0]}",
+                      markup=False, highlight=False)
+        for group in rep.mixed_groups(loaded):
+            err.print(f"warning: {group} pools runs with different hyperparameters, budgets or instance files",
+                      markup=False, highlight=False)
+        rows = rep.summarize(loaded, budgets, resamples, confidence, seed, cis=cis)
     if plot is not None:
         if plot.suffix.lower() not in (".png", ".pdf", ".svg"):
             raise UserError(f"--plot {plot}: use a .png, .pdf or .svg file name")

@@ -176,3 +176,37 @@ def test_cis_side_by_side_match_one_at_a_time(rng):
     np.testing.assert_array_equal(bootstrap_cis(samples, 2_000, 0.9, 7, threads=1), one_by_one)
     np.testing.assert_array_equal(bootstrap_cis(samples, 2_000, 0.9, 7, threads=3), one_by_one)
 
+
+def test_the_ci_worker_process_computes_the_same_cis(rng, monkeypatch):
+    from multipolar_cli import report
+    from multipolar_cli.ci_worker import CIWorker
+
+    samples = [rng.normal(50, 10, size=n).tolist() for n in (40, 3, 1)]
+    expected = report.bootstrap_cis(samples, 1_000, 0.95, 2)
+
+    def not_here(*args):
+        raise AssertionError("computed in the parent, not in the worker")
+
+    monkeypatch.setattr(report, "bootstrap_cis", not_here)
+    with CIWorker() as worker:
+        np.testing.assert_array_equal(worker(samples, 1_000, 0.95, 2), expected)  # bit for bit
+    with CIWorker() as unused:  # a worker never called is stopped on exit
+        proc = unused._proc
+    assert proc.returncode is not None
+
+
+def test_report_process_imports_neither_scipy_nor_torch(tmp_path):
+    import subprocess
+    import sys
+
+    _write_run(tmp_path, "a", [(8, 0, 1.0, 8), (16, 0, 3.0, 8)])
+    _write_run(tmp_path, "b", [(8, 0, 2.0, 8)])
+    code = ("import atexit, sys; from multipolar_cli.cli import main\n"
+            "atexit.register(lambda: print([m for m in ('scipy', 'torch', 'stable_baselines3', 'gymnasium') "
+            "if m in sys.modules], file=sys.stderr))\n"
+            f"sys.argv = ['multipolar', 'report', {str(tmp_path)!r}, '--at', '10', '--format', 'json']; main()")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr.strip().splitlines()[-1] == "[]"
+    (row,) = json.loads(proc.stdout)
+    assert row["n_runs"] == 2 and row["mean"] == pytest.approx(1.5) and row["lo"] == pytest.approx(1.0)
