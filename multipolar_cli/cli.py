@@ -498,8 +498,9 @@ def report(
     if not 0 < confidence < 1:
         raise UserError("--confidence must be between 0 and 1")
     unreadable: list[str] = []
-    with CIWorker() as cis:  # imports scipy.stats in another process while this one reads the runs
-        from multipolar_cli import report as rep
+    # the CIs' process imports scipy.stats (~1 s) while this one reads the runs; main() may have started it
+    with _early_ci.pop() if _early_ci else CIWorker() as cis:
+        from multipolar_cli import report as rep  # numpy and safetensors: after the child has started
 
         loaded = rep.load_runs(runs, unreadable)
         if unreadable:
@@ -537,9 +538,18 @@ def _root(version: Annotated[bool, typer.Option("--version", callback=_version, 
     pass
 
 
+_early_ci: list = []  # the CI worker of a `report` command, started by main()
+
+
 def main() -> None:
     from multipolar_cli.errors import UserError
 
+    if sys.argv[1:2] == ["report"]:
+        # report's wall time is mostly its CI process importing scipy.stats: start it before typer
+        # parses the arguments (~0.3 s, most of it importing pydantic); unused, it is stopped below
+        from multipolar_cli.ci_worker import CIWorker
+
+        _early_ci.append(CIWorker())
     try:
         rc = app(standalone_mode=False)
     except UserError as e:
@@ -562,4 +572,7 @@ def main() -> None:
     except (Abort, KeyboardInterrupt):
         err.print("aborted", markup=False)
         sys.exit(130)
+    finally:
+        while _early_ci:
+            _early_ci.pop().close()
     sys.exit(rc if isinstance(rc, int) else 0)
