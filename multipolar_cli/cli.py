@@ -6,7 +6,7 @@ import json
 import sys
 import re
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import TYPE_CHECKING, Annotated, Optional
 
 import typer
 
@@ -22,6 +22,9 @@ from rich.console import Console
 from rich.table import Table
 
 from multipolar_cli import __version__
+
+if TYPE_CHECKING:
+    from multipolar_cli.ci_worker import CIWorker
 
 app = typer.Typer(
     name="multipolar",
@@ -538,7 +541,7 @@ def _root(version: Annotated[bool, typer.Option("--version", callback=_version, 
     pass
 
 
-_early_ci: list = []  # the CI worker of a `report` command, started by main()
+_early_ci: list[CIWorker] = []  # the CI worker of a `report` command, started by main()
 
 
 def main() -> None:
