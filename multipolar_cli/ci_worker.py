@@ -20,6 +20,9 @@ from collections.abc import Sequence
 # the child takes the parent's sys.path, so it imports the same multipolar_cli, numpy and scipy
 _CHILD = ("import json, sys; sys.path[:] = json.loads(sys.argv[1]); "
           "from multipolar_cli.ci_worker import serve; serve()")
+# The bootstrap calls no BLAS, but numpy's and scipy's OpenBLAS each start a thread per core when
+# imported: ~0.25 s of CPU here, which the report process needs on a 2-core machine.
+ONE_BLAS_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 class CIWorker:
@@ -34,7 +37,7 @@ class CIWorker:
             try:  # its stderr is dropped: on any failure the same CIs come from this process
                 self._proc = subprocess.Popen([sys.executable, "-c", _CHILD, json.dumps(sys.path)],
                                               stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                              stderr=subprocess.DEVNULL)
+                                              stderr=subprocess.DEVNULL, env={**os.environ, **ONE_BLAS_THREAD})
             except OSError:
                 pass
 

@@ -550,8 +550,12 @@ def main() -> None:
     if sys.argv[1:2] == ["report"]:
         # report's wall time is mostly its CI process importing scipy.stats: start it before typer
         # parses the arguments (~0.3 s, most of it importing pydantic); unused, it is stopped below
-        from multipolar_cli.ci_worker import CIWorker
+        import os
 
+        from multipolar_cli.ci_worker import ONE_BLAS_THREAD, CIWorker
+
+        for var, n in ONE_BLAS_THREAD.items():  # nor does this process call BLAS (numpy not yet imported)
+            os.environ.setdefault(var, n)
         _early_ci.append(CIWorker())
     try:
         rc = app(standalone_mode=False)
