@@ -106,12 +106,11 @@ def test_critic_does_not_see_source_actions(rng):
                             model.policy.get_distribution(flipped).distribution.logits)
 
 
-
-@pytest.mark.parametrize("family_name,method,overrides", [
-    ("cartpole", "multipolar", {"n_envs": 2, "n_steps": 32, "batch_size": 32}),
-    ("lunarlander", "multipolar", {"learning_starts": 32, "batch_size": 32}),
+@pytest.mark.parametrize("family_name,overrides", [
+    ("cartpole", {"n_envs": 2, "n_steps": 32, "batch_size": 32}),  # PPO
+    ("lunarlander", {"learning_starts": 32, "batch_size": 32}),  # SAC
 ])
-def test_foreach_adam_trains_bitwise_like_sb3_default(rng, monkeypatch, family_name, method, overrides):
+def test_foreach_adam_trains_bitwise_like_sb3_default(rng, monkeypatch, family_name, overrides):
     # our optimizer setting is a speed-up only: same seed, same weights as with SB3's default Adam
     from multipolar_cli import training
     from multipolar_cli.config import resolve
@@ -125,7 +124,8 @@ def test_foreach_adam_trains_bitwise_like_sb3_default(rng, monkeypatch, family_n
                        for _ in range(2)])
 
     def trained() -> tuple[th.Tensor, list]:
-        model = training.build_model(cfg, training.make_venv(family, params, cfg, seed=0, bank=bank), 0, method)
+        model = training.build_model(cfg, training.make_venv(family, params, cfg, seed=0, bank=bank), 0,
+                                     "multipolar")
         optimizers = [model.policy.optimizer] if cfg.algorithm == "ppo" else [model.actor.optimizer,
                                                                              model.critic.optimizer]
         model.learn(128)
