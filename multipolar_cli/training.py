@@ -22,6 +22,7 @@ from gymnasium import spaces
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 from torch import nn
 
@@ -73,7 +74,10 @@ def build_model(cfg: TrainConfig, venv: VecEnv, seed: int, method: str = "mlp") 
     if method != "mlp":
         policy = transfer_policy
         policy_kwargs["method"] = method
-    return algo(policy, venv, seed=seed, policy_kwargs=policy_kwargs, device="cpu", verbose=0, **cfg.sb3_kwargs())
+    model = algo(policy, venv, seed=seed, policy_kwargs=policy_kwargs, device="cpu", verbose=0, **cfg.sb3_kwargs())
+    # SB3's default logger creates an empty $TMPDIR/SB3-<time> folder on every learn(); we log nothing
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    return model
 
 
 def transfer_head(model: BaseAlgorithm) -> nn.Module:

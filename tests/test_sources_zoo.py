@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import struct
+import tempfile
 
 import numpy as np
 import pytest
@@ -80,6 +81,13 @@ def trained(family_name, steps=2048, **overrides):
     model = build_model(cfg, venv, seed=0)
     model.learn(steps)
     return family, cfg, params, model
+
+
+def test_training_leaves_no_log_folder_behind(tmp_path, monkeypatch):
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    monkeypatch.delenv("SB3_LOGDIR", raising=False)
+    trained("cartpole", steps=64)
+    assert list(tmp_path.glob("SB3-*")) == []
 
 
 def meta_for(family, params, cfg, entry_id="t-src", **kw):
