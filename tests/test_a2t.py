@@ -14,7 +14,7 @@ from multipolar_cli.envs import get_family
 from multipolar_cli.heads import PRE_TANH_LIMIT, A2THead
 from multipolar_cli.policies import MultipolarPolicy
 from multipolar_cli.sources import SourceActions, SourceBank
-from multipolar_cli.training import build_model, make_venv
+from multipolar_cli.training import build_model, make_venv, transfer_head
 from tests.test_sources_zoo import random_actor
 
 
@@ -82,6 +82,37 @@ def test_forced_attention_reproduces_that_source_discrete(rng):
         obs = venv.step(act)[0]
 
 
+def continuous_sources(rng, family, k):
+    env = family.make({p.name: (p.low + p.high) / 2 for p in family.params})
+    obs_dim, d = env.observation_space.shape[0], env.action_space.shape[0]
+    env.close()
+    out = "tanh" if family.algorithm == "sac" else "clip"
+    return [random_actor(rng, obs_dim=obs_dim, d=d, output=out, norm=False) for _ in range(k)]
+
+
+@pytest.mark.parametrize("family_name", ["pendulum-swingup", "lunarlander"])  # PPO Gaussian, SAC actor
+def test_forced_attention_reproduces_that_source_through_the_policy(rng, family_name):
+    family = get_family(family_name)
+    params = {p.name: (p.low + p.high) / 2 for p in family.params}
+    cfg = resolve(family, {"n_envs": 2} if family.algorithm == "ppo" else {}, 64)
+    venv = make_venv(family, params, cfg, seed=0, bank=SourceBank(continuous_sources(rng, family, 3)))
+    model = build_model(cfg, venv, seed=0, method="a2t")
+    force_attention(transfer_head(model), 2)
+    obs = venv.reset()
+    near_bounds = 0
+    for _ in range(30):
+        act = model.predict(obs, deterministic=True)[0]
+        src = obs["sources"][:, 2]
+        if family.algorithm == "sac":  # the pre-squash mean is atanh of the action, within its limit
+            near_bounds += int(np.sum(np.abs(src) > PRE_TANH_LIMIT))
+            src = np.clip(src, -PRE_TANH_LIMIT, PRE_TANH_LIMIT)
+        np.testing.assert_allclose(act, src, atol=1e-5)
+        obs = venv.step(act)[0]
+    venv.close()
+    if family.algorithm == "sac":
+        assert near_bounds < 30 * src.size  # most actions were compared exactly, not just clipped
+
+
 def test_a2t_has_two_networks_of_the_baseline_architecture(rng):
     bank = SourceBank([random_actor(rng) for _ in range(4)])
     venv = SourceActions(make_vec_env("CartPole-v1", n_envs=2, seed=0, vec_env_cls=DummyVecEnv), bank)
@@ -97,16 +128,17 @@ def test_a2t_has_two_networks_of_the_baseline_architecture(rng):
 @pytest.mark.parametrize("family_name,overrides,steps", [
     ("cartpole", {"n_envs": 2, "n_steps": 32, "batch_size": 64}, 256),
     ("lunarlander", {"learning_starts": 20}, 80),
+    ("pendulum-swingup", {"n_envs": 2, "n_steps": 32, "batch_size": 64}, 128),
 ])
 def test_a2t_trains_end_to_end(rng, family_name, overrides, steps):
     family = get_family(family_name)
     params = {p.name: (p.low + p.high) / 2 for p in family.params}
     env = family.make(params)
-    obs_dim = env.observation_space.shape[0]
-    if family.algorithm == "sac":
-        actors = [random_actor(rng, obs_dim=obs_dim, d=2, output="tanh", norm=False) for _ in range(2)]
+    if hasattr(env.action_space, "n"):
+        actors = [random_actor(rng, obs_dim=env.observation_space.shape[0], d=env.action_space.n) for _ in range(2)]
     else:
-        actors = [random_actor(rng, obs_dim=obs_dim, d=env.action_space.n) for _ in range(2)]
+        actors = continuous_sources(rng, family, 2)
+    env.close()
     cfg = resolve(family, overrides, steps)
     model = build_model(cfg, make_venv(family, params, cfg, seed=0, bank=SourceBank(actors)), seed=0, method="a2t")
     before = {k: v.clone() for k, v in model.policy.state_dict().items()}

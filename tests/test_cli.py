@@ -30,6 +30,14 @@ def test_sample_envs_same_seed_same_file(tmp_path):
     assert a.read_bytes() == b.read_bytes()
 
 
+def test_transfer_help_names_every_method():
+    from multipolar_cli.heads import ALL_METHODS
+
+    text = " ".join(run_cli("transfer", "--help", check=True).stdout.split())
+    for m in ALL_METHODS:
+        assert f"{m}," in text or f"{m} " in text, m
+
+
 def test_zoo_list_and_show(tiny_zoo):
     proc = run_cli("zoo", "list", "--zoo", str(tiny_zoo["zoo"]), "--json", check=True)
     rows = json.loads(proc.stdout)
