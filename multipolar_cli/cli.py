@@ -48,18 +48,20 @@ ThreadsOpt = Annotated[int, typer.Option("--threads", min=1, help="Torch and BLA
 OverwriteRunsOpt = Annotated[bool, typer.Option("--overwrite", help="Retrain runs whose folder is already complete.")]
 
 
-def parse_ints(text: str, what: str) -> list[int]:
+def parse_ints(text: str, what: str, ranges: bool = True) -> list[int]:
     """`0,1,2` or `8-15` or a mix: distinct non-negative integers, in the order given."""
     from multipolar_cli.errors import UserError
 
+    example = "0,1,2 or 0-7" if ranges else "50000,100000"
     parts = [p.strip() for p in text.split(",")]
     if not text.strip() or any(not p for p in parts):
-        raise UserError(f"{what}: empty or malformed list {text!r} (expected e.g. 0,1,2 or 0-7)")
+        raise UserError(f"{what}: empty or malformed list {text!r} (expected e.g. {example})")
     values: list[int] = []
     for p in parts:
-        m = re.fullmatch(r"(\d+)(?:-(\d+))?", p)
-        if m is None or (m.group(2) is not None and int(m.group(2)) < int(m.group(1))):
-            raise UserError(f"{what}: {p!r} is not a non-negative integer or a range like 0-7")
+        m = re.fullmatch(r"(\d+)(?:-(\d+))?" if ranges else r"(\d+)()", p)
+        if m is None or (m.group(2) and int(m.group(2)) < int(m.group(1))):
+            raise UserError(f"{what}: {p!r} is not a non-negative integer" + (" or a range like 0-7" if ranges else
+                                                                             f" (expected e.g. {example})"))
         lo = int(m.group(1))
         values.extend(range(lo, int(m.group(2) or lo) + 1))
     if max(values) > MAX_SEED:
@@ -157,6 +159,7 @@ def train_source(
     from multipolar_cli.config import resolve
     from multipolar_cli.envs import get_family
     from multipolar_cli.errors import UserError
+    from multipolar_cli.fileio import check_output_dir
     from multipolar_cli.runner import run_jobs
     from multipolar_cli.training import SourceJob, source_id
     from multipolar_cli.zoo import Zoo
@@ -165,6 +168,7 @@ def train_source(
     family = get_family(inst_set.family)
     cfg = resolve(family, _overrides(config, sets), timesteps)
     zoo_obj = Zoo(zoo)
+    check_output_dir(zoo_obj.root, "--zoo")
     plan = []
     for i in parse_ints(ids, "--ids"):
         inst = inst_set.get(i)
@@ -205,7 +209,10 @@ def zoo_list(
     z = Zoo(zoo)
     if zoo is not None and not z.root.is_dir():
         raise UserError(f"zoo folder {z.root} does not exist")
-    rows = [summary(m) for m in z.list(env)]
+    problems: list[str] = []
+    rows = [summary(m) for m in z.list(env, problems)]
+    for p in problems:  # one bad file should not hide the rest of the zoo
+        err.print(f"warning: skipped {p}", markup=False, highlight=False, soft_wrap=True)
     if as_json:
         print(json.dumps(rows, indent=2))
         return
@@ -243,9 +250,12 @@ def zoo_import(
 
     Example: multipolar zoo import ~/Downloads/hopper-i3-s1.safetensors --zoo myzoo
     """
+    from multipolar_cli.fileio import check_output_dir
     from multipolar_cli.zoo import Zoo, import_entries
 
-    for dest in import_entries(files, Zoo(zoo).root, overwrite):
+    root = Zoo(zoo).root
+    check_output_dir(root, "--zoo")
+    for dest in import_entries(files, root, overwrite):
         err.print(f"imported {dest}")
 
 
@@ -349,6 +359,7 @@ def transfer(
     """
     from multipolar_cli.errors import UserError
     from multipolar_cli.runner import run_jobs
+    from multipolar_cli.fileio import check_output_dir
     from multipolar_cli.training import check_sources, make_transfer_job
 
     methods, inst_set, family, cfg, zoo_obj = _targets_setup(method, "--method", instances_file, config, sets,
@@ -366,6 +377,7 @@ def transfer(
             for s in seeds:
                 plan.append(make_transfer_job(family, t, m, s, cfg, entries, zoo_obj, runs, str(instances_file),
                                               overwrite))
+    check_output_dir(runs, "--runs")
     outcomes = run_jobs(plan, workers=jobs, threads=threads, console=err)
     _print_runs(outcomes, cfg.timesteps)
     _finish(outcomes)
@@ -402,6 +414,7 @@ def sweep(
     """
     from multipolar_cli import sweep as sweep_lib
     from multipolar_cli.errors import UserError
+    from multipolar_cli.fileio import check_output_dir
     from multipolar_cli.runner import run_jobs
 
     if k < 1 or source_sets < 1:
@@ -417,6 +430,7 @@ def sweep(
         for job in plan:
             print(f"{job.name}\t{','.join(job.sources) or '-'}")
         return
+    check_output_dir(runs, "--runs")
     outcomes = run_jobs(plan, workers=jobs, threads=threads, console=err)
     _print_runs(outcomes, cfg.timesteps)
     _finish(outcomes)
@@ -491,7 +505,7 @@ def report(
     from multipolar_cli.ci_worker import CIWorker
     from multipolar_cli.errors import UserError
 
-    budgets = parse_ints(at, "--at")
+    budgets = parse_ints(at, "--at", ranges=False)  # a range of step counts would mean thousands of CIs
     if any(b <= 0 for b in budgets):
         raise UserError("--at: budgets must be positive step counts")
     if fmt not in ("table", "markdown", "csv", "json"):
@@ -508,10 +522,10 @@ def report(
         loaded = rep.load_runs(runs, unreadable)
         if unreadable:
             err.print(f"warning: skipped {len(unreadable)} unreadable run folder(s), e.g. {unreadable[0]}",
-                      markup=False, highlight=False)
+                      markup=False, highlight=False, soft_wrap=True)
         for group in rep.mixed_groups(loaded):
             err.print(f"warning: {group} pools runs with different hyperparameters, budgets or instance files",
-                      markup=False, highlight=False)
+                      markup=False, highlight=False, soft_wrap=True)
         rows = rep.summarize(loaded, budgets, resamples, confidence, seed, cis=cis)
     if plot is not None:
         if plot.suffix.lower() not in (".png", ".pdf", ".svg"):

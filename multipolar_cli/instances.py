@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from multipolar_cli import __version__
 from multipolar_cli.envs import get_family
@@ -47,7 +47,7 @@ class InstanceSet(BaseModel):
     family: str
     seed: int
     ranges: dict[str, Range]
-    instances: list[Instance]
+    instances: list[Instance] = Field(min_length=1)
     tool_version: str = __version__
 
     @model_validator(mode="after")
@@ -70,7 +70,8 @@ class InstanceSet(BaseModel):
         for inst in self.instances:
             if inst.id == instance_id:
                 return inst
-        raise UserError(f"no instance {instance_id} in this file (ids {self.instances[0].id}..{self.instances[-1].id})")
+        ids = sorted(i.id for i in self.instances)
+        raise UserError(f"no instance {instance_id} in this file (ids {ids[0]}..{ids[-1]})")
 
 
 def parse_range(text: str) -> tuple[str, float, float]:

@@ -258,9 +258,21 @@ class Zoo:
             raise UserError(f"zoo entry {entry_id!r} not found in {self.root}")
         return load_source(path)
 
-    def list(self, family: str | None = None) -> list[SourceMeta]:
-        metas = [read_meta(self.root / f"{i}.safetensors") for i in self.ids()]
-        return [m for m in metas if family is None or m.family == family]
+    def list(self, family: str | None = None, problems: list[str] | None = None) -> list[SourceMeta]:
+        """Every entry (of `family`) after the full check. With `problems` given, an entry that fails
+        is skipped and its one-line reason appended there; otherwise the first failure is raised."""
+        metas = []
+        for i in self.ids():
+            try:
+                meta = self.load(i).meta
+            except UserError as e:
+                if problems is None:
+                    raise
+                problems.append(str(e))
+                continue
+            if family is None or meta.family == family:
+                metas.append(meta)
+        return metas
 
 
 def import_entries(paths: Sequence[str | Path], zoo_dir: str | Path, overwrite: bool = False) -> list[Path]:

@@ -346,3 +346,42 @@ def test_zoo_import_refuses_the_same_id_twice(tiny_zoo, tmp_path):
     dest = tmp_path / "mine"
     assert_user_error(run_cli("zoo", "import", str(good), str(copy), "--zoo", str(dest)), "given twice")
     assert not dest.exists()
+
+
+def test_output_folders_that_are_files_are_refused_before_training(transfer_args, tiny_zoo, tmp_path):
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    assert_user_error(run_cli(*transfer_args(**{"--runs": str(afile)})), "is a file, not a folder")
+    assert_user_error(run_cli("train-source", "--instances", str(tiny_zoo["cartpole"]), "--ids", "5",
+                              "--timesteps", "256", "--zoo", str(afile / "zoo")), "is a file, not a folder")
+    assert_user_error(run_cli("zoo", "import", str(tiny_zoo["zoo"] / "cartpole-i0-s1.safetensors"),
+                              "--zoo", str(afile)), "is a file, not a folder")
+    assert afile.read_text() == "x" and sorted(tmp_path.iterdir()) == [afile]
+
+
+def test_empty_instances_file_is_refused(transfer_args, tiny_zoo, tmp_path):
+    data = json.loads(tiny_zoo["cartpole"].read_text())
+    data["instances"] = []
+    empty = tmp_path / "empty.json"
+    empty.write_text(json.dumps(data))
+    assert_user_error(run_cli(*transfer_args(**{"--instances": str(empty), "--method": "mlp"})), "at least 1")
+    assert not (tmp_path / "runs").exists()
+
+
+def test_report_budgets_are_step_counts_not_ranges(tmp_path):
+    tmp_path.joinpath("runs").mkdir()
+    assert_user_error(run_cli("report", str(tmp_path / "runs"), "--at", "1000-100000"), "'1000-100000'")
+
+
+def test_zoo_list_skips_and_names_entries_that_fail_the_check(tiny_zoo, tmp_path):
+    zoo = tmp_path / "zoo"
+    zoo.mkdir()
+    src = tiny_zoo["zoo"] / "cartpole-i0-s1.safetensors"
+    (zoo / "cartpole-i0-s1.safetensors").write_bytes(src.read_bytes())
+    (zoo / "cartpole-i9-s1.safetensors").write_bytes(src.read_bytes())  # renamed: its id says i0
+    (zoo / "cartpole-bad.safetensors").write_bytes(b"junk")
+    proc = run_cli("zoo", "list", "--zoo", str(zoo), "--json", check=True)
+    assert [r["id"] for r in json.loads(proc.stdout)] == ["cartpole-i0-s1"]
+    warnings = proc.stderr.strip().splitlines()
+    assert len(warnings) == 2 and all(w.startswith("warning: skipped zoo entry") for w in warnings)
+    assert "cartpole-bad" in warnings[0] and "does not match its id" in warnings[1]
