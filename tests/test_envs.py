@@ -103,6 +103,24 @@ def test_env_checker(family_name):
         check_env(env.unwrapped, skip_render_check=True)
 
 
+@pytest.mark.parametrize("family_name", list(FAMILIES))
+def test_observations_stay_in_the_space_at_the_ranges_corners(family_name):
+    """The paper's ranges reach beyond the stock envs' defaults; the declared spaces must still hold."""
+    family = get_family(family_name)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        params = {p.name: (p.low, p.high)[rng.integers(2)] for p in family.params}
+        env = family.make(params)
+        env.action_space.seed(0)
+        obs, _ = env.reset(seed=0)
+        for _ in range(300):
+            assert env.observation_space.contains(obs), (params, obs)
+            obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
+            if terminated or truncated:
+                obs, _ = env.reset()
+        env.close()
+
+
 def test_bad_params_are_user_errors():
     family = get_family("cartpole")
     with pytest.raises(UserError, match="missing"):

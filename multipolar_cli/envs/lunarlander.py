@@ -13,6 +13,7 @@ from collections.abc import Mapping
 from types import ModuleType
 
 import gymnasium as gym
+import numpy as np
 from gymnasium.envs.box2d import lunar_lander
 
 from multipolar_cli.envs.base import EnvFamily, Param
@@ -62,6 +63,13 @@ def apply(env: gym.Env, params: Mapping[str, float]) -> gym.Env:
     module = env.unwrapped.physics_module
     for name, global_name in GLOBALS.items():
         setattr(module, global_name, params[name])
+    # gymnasium's bounds (|y| <= 2.5, |angle| <= 2pi, ...) hold for the default engines only: with the
+    # paper's stronger main engine and smaller scale the lander flies higher and spins further.
+    # Position, velocity, angle and angular velocity are unbounded; the leg contacts stay in [0, 1].
+    space = env.unwrapped.observation_space
+    low, high = space.low.copy(), space.high.copy()
+    low[:6], high[:6] = -np.inf, np.inf
+    env.unwrapped.observation_space = gym.spaces.Box(low, high, dtype=space.dtype)
     return env
 
 
