@@ -490,7 +490,8 @@ def evaluate(
 @app.command("report")
 def report(
     runs: Annotated[Path, typer.Argument(help="Folder holding run folders (searched recursively).")],
-    at: Annotated[str, typer.Option("--at", help="Budgets in env steps: 50000,100000.")] = "50000,100000",
+    at: Annotated[Optional[str], typer.Option("--at", help="Budgets in env steps: 50000,100000 (default: half "
+                                              "and all of each env's training budget).")] = None,
     fmt: Annotated[str, typer.Option("--format", help="table, markdown, csv or json.")] = "table",
     resamples: Annotated[int, typer.Option("--resamples", help="Bootstrap resamples.")] = 10_000,
     confidence: Annotated[float, typer.Option("--confidence", help="Confidence level.")] = 0.95,
@@ -505,8 +506,8 @@ def report(
     from multipolar_cli.ci_worker import CIWorker
     from multipolar_cli.errors import UserError
 
-    budgets = parse_ints(at, "--at", ranges=False)  # a range of step counts would mean thousands of CIs
-    if any(b <= 0 for b in budgets):
+    budgets = parse_ints(at, "--at", ranges=False) if at is not None else None  # a range: thousands of CIs
+    if budgets is not None and any(b <= 0 for b in budgets):
         raise UserError("--at: budgets must be positive step counts")
     if fmt not in ("table", "markdown", "csv", "json"):
         raise UserError(f"unknown --format {fmt!r} (table, markdown, csv, json)")

@@ -38,6 +38,7 @@ class Run:
     timesteps: np.ndarray  # episode end, in env steps
     returns: np.ndarray
     trained_steps: int | None = None  # how far the run trained; a budget beyond it is not scored
+    budget: int | None = None  # the --timesteps it was given
     config: str | None = None  # digest of its hyperparameters and instances file
 
 
@@ -122,7 +123,7 @@ def _read_binary(path: str) -> Run:
         t, r = f.get_tensor("timestep"), f.get_tensor("return")
     return Run(name=meta["name"], env=meta["env"], method=meta["method"], k=int(meta["k"]), seed=int(meta["seed"]),
                target=int(meta["target"]), timesteps=t, returns=r, trained_steps=meta.get("trained_steps"),
-               config=meta.get("config"))
+               budget=meta.get("budget", meta.get("trained_steps")), config=meta.get("config"))
 
 
 def _read_text(run_dir: Path) -> Run:
@@ -136,7 +137,7 @@ def _read_text(run_dir: Path) -> Run:
         trained = None
     return Run(name=cfg["name"], env=cfg["env"], method=cfg["method"], k=int(cfg["k"]), seed=int(cfg["seed"]),
                target=int(cfg["target"]["id"]), timesteps=t, returns=r, trained_steps=trained,
-               config=config_digest(cfg))
+               budget=cfg.get("timesteps", trained), config=config_digest(cfg))
 
 
 def read_episodes(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -153,17 +154,30 @@ def _method_key(method: str) -> tuple[int, str]:
     return (METHOD_ORDER.index(method) if method in METHOD_ORDER else len(METHOD_ORDER), method)
 
 
-def summarize(runs: Iterable[Run], at: Sequence[int], n_resamples: int = 10_000, confidence: float = 0.95,
-              seed: int = 0, cis: CIFunction = bootstrap_cis) -> list[dict[str, Any]]:
+def default_budgets(runs: Iterable[Run]) -> dict[str, list[int]]:
+    """Per env, half and all of its largest training budget: every method of an env is scored at the
+    same step counts, and runs at the paper's budgets (e.g. Hopper's 2M) are not cut at CartPole's."""
+    largest: dict[str, int] = {}
+    for run in runs:
+        b = run.budget or (int(run.timesteps.max()) if run.timesteps.size else 0)
+        largest[run.env] = max(largest.get(run.env, 0), b)
+    return {env: sorted({max(b // 2, 1), max(b, 1)}) for env, b in largest.items()}
+
+
+def summarize(runs: Iterable[Run], at: Sequence[int] | None = None, n_resamples: int = 10_000,
+              confidence: float = 0.95, seed: int = 0, cis: CIFunction = bootstrap_cis) -> list[dict[str, Any]]:
     """One row per (env, method, K) group and budget: mean, lo, hi, n_runs (the runs that trained at
-    least that many steps and finished an episode by then). `cis` computes the intervals."""
+    least that many steps and finished an episode by then). Budgets `at`, or by default half and all
+    of each env's budget (`default_budgets`). `cis` computes the intervals."""
+    runs = list(runs)
+    per_env = default_budgets(runs) if at is None else None
     groups: dict[tuple[str, str, int], list[Run]] = {}
     for run in runs:
         groups.setdefault((run.env, run.method, run.k), []).append(run)
     rows, samples = [], []
     for env, method, k in sorted(groups, key=lambda g: (g[0], _method_key(g[1]), g[2])):
         members = groups[(env, method, k)]
-        for n in at:
+        for n in (per_env[env] if per_env is not None else at):
             reached = [r for r in members if r.trained_steps is None or r.trained_steps >= n]
             scores = [s for r in reached if not math.isnan(s := run_score(r.timesteps, r.returns, n))]
             if scores:
@@ -207,19 +221,32 @@ def pivot(rows: Sequence[dict[str, Any]]) -> tuple[list[int], list[tuple[tuple[s
     return budgets, list(table.items())
 
 
+def by_budgets(rows: Sequence[dict[str, Any]]) -> list[list[dict[str, Any]]]:
+    """The rows split into one table per set of budgets (envs scored at their own budgets by default)."""
+    envs: dict[str, set[int]] = {}
+    for r in rows:
+        envs.setdefault(r["env"], set()).add(r["at"])
+    tables: dict[frozenset[int], list[dict[str, Any]]] = {}
+    for r in rows:
+        tables.setdefault(frozenset(envs[r["env"]]), []).append(r)
+    return list(tables.values())
+
+
 def label(method: str, k: int) -> str:
     return method if method in ("mlp", "rpl") else f"{method} (K={k})"
 
 
 def to_markdown(rows: Sequence[dict[str, Any]]) -> str:
-    budgets, table = pivot(rows)
-    head = "| env | method | runs | " + " | ".join(f"{b:,}" for b in budgets) + " |"
-    sep = "|---|---|---|" + "---|" * len(budgets)
-    lines = [head, sep]
-    for (env, method, k), by_at in table:
-        n = max(r["n_runs"] for r in by_at.values())
-        lines.append(f"| {env} | {label(method, k)} | {n} | " + " | ".join(cell(by_at[b]) for b in budgets) + " |")
-    return "\n".join(lines) + "\n"
+    blocks = []
+    for part in by_budgets(rows):
+        budgets, table = pivot(part)
+        lines = ["| env | method | runs | " + " | ".join(f"{b:,}" for b in budgets) + " |",
+                 "|---|---|---|" + "---|" * len(budgets)]
+        for (env, method, k), by_at in table:
+            n = max(r["n_runs"] for r in by_at.values())
+            lines.append(f"| {env} | {label(method, k)} | {n} | " + " | ".join(cell(by_at[b]) for b in budgets) + " |")
+        blocks.append("\n".join(lines) + "\n")
+    return "\n".join(blocks)
 
 
 def to_csv(rows: Sequence[dict[str, Any]]) -> str:
@@ -236,15 +263,20 @@ def to_json(rows: Sequence[dict[str, Any]]) -> str:
 
 
 def to_rich(rows: Sequence[dict[str, Any]], title: str | None = None):
+    """One rich table per set of budgets (a Group of them when the envs' budgets differ)."""
+    from rich.console import Group
     from rich.table import Table
 
-    budgets, table = pivot(rows)
-    t = Table(title=title or "mean training return (95% bootstrap CI, pivotal)")
-    for col in ("env", "method", "runs"):
-        t.add_column(col)
-    for b in budgets:
-        t.add_column(f"{b:,} steps", justify="right")
-    for (env, method, k), by_at in table:
-        n = max(r["n_runs"] for r in by_at.values())
-        t.add_row(env, label(method, k), str(n), *(cell(by_at[b]) for b in budgets))
-    return t
+    tables = []
+    for part in by_budgets(rows):
+        budgets, table = pivot(part)
+        t = Table(title=title or "mean training return (95% bootstrap CI, pivotal)")
+        for col in ("env", "method", "runs"):
+            t.add_column(col)
+        for b in budgets:
+            t.add_column(f"{b:,} steps", justify="right")
+        for (env, method, k), by_at in table:
+            n = max(r["n_runs"] for r in by_at.values())
+            t.add_row(env, label(method, k), str(n), *(cell(by_at[b]) for b in budgets))
+        tables.append(t)
+    return tables[0] if len(tables) == 1 else Group(*tables)

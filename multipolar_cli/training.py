@@ -366,7 +366,8 @@ def write_episodes(run_dir: Path, episodes: EpisodeLog, config: dict, trained_st
     atomic_write_text(run_dir / "episodes.csv", episodes.csv())
     meta = {"multipolar": json.dumps({"format": "multipolar.episodes", "format_version": 1,
                                       **{k: config[k] for k in RUN_KEYS}, "target": config["target"]["id"],
-                                      "trained_steps": trained_steps, "config": config_digest(config)})}
+                                      "trained_steps": trained_steps, "budget": config.get("timesteps"),
+                                      "config": config_digest(config)})}
     atomic_write(run_dir / "episodes.safetensors", lambda p: save_file(episodes.arrays(), str(p), metadata=meta))
 
 

@@ -62,6 +62,21 @@ def synthetic_runs(rng, n=12):
     return runs
 
 
+def test_default_budgets_are_half_and_all_of_each_envs_budget(rng):
+    runs = synthetic_runs(rng, n=3)
+    for r in runs:
+        r.budget = 100_000
+    hopper = [Run(f"h{i}", "hopper", m, k, i, i, np.array([5.0e5, 2.0e6]), np.array([1.0, 2.0 + i]),
+                  trained_steps=2_015_232, budget=2_000_000) for i in range(3) for m, k in (("mlp", 0), ("rpl", 1))]
+    rows = summarize(runs + hopper, n_resamples=1000)
+    ats = {(r["env"], r["at"]) for r in rows}
+    assert ats == {("cartpole", 50_000), ("cartpole", 100_000), ("hopper", 1_000_000), ("hopper", 2_000_000)}
+    assert all(r["n_runs"] == 3 for r in rows)
+    md = to_markdown(rows)  # one table per env budget, no empty columns
+    assert md.count("| env | method | runs |") == 2 and "|  |" not in md
+    assert "| 1,000,000 | 2,000,000 |" in md and "| 50,000 | 100,000 |" in md
+
+
 def test_summarize_groups_by_env_method_k(rng):
     runs = synthetic_runs(rng)
     rows = summarize(runs, [50_000, 100_000])
