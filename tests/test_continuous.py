@@ -5,17 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch as th
-from stable_baselines3 import PPO
-from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from multipolar_cli.config import resolve
 from multipolar_cli.envs import get_family
 from multipolar_cli.heads import PRE_TANH_LIMIT, MultipolarHead
 from multipolar_cli.sources import SourceBank
-from multipolar_cli.training import build_model, deterministic_actor, make_venv
+from multipolar_cli.training import build_model, deterministic_actor, find_vecnormalize, make_venv
 from multipolar_cli.zoo import load_source, save_source
-from tests.test_sources_zoo import meta_for, random_actor
+from tests.test_sources_zoo import meta_for, random_actor, trained
 
 
 def test_pre_tanh_head_by_hand():
@@ -126,22 +123,15 @@ def test_sac_zoo_round_trip(tmp_path, rng):
 
 
 def test_continuous_ppo_round_trip_with_own_normalisation(tmp_path, rng):
-    """A normalised continuous PPO source (Pendulum) gives the trained policy's deterministic actions."""
-    from multipolar_cli.zoo import SpaceSpec
-
-    venv = VecNormalize(make_vec_env("Pendulum-v1", n_envs=2, seed=0, vec_env_cls=DummyVecEnv))
-    model = PPO("MlpPolicy", venv, n_steps=128, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
-    model.learn(512)
-    cfg = resolve(get_family("acrobot"), {"net_arch": [16]}, 512)  # a tanh PPO config
+    """A Hopper source (PPO, VecNormalize) gives the trained policy's deterministic actions."""
+    family, cfg, params, model = trained("hopper", steps=256, n_envs=2, n_steps=128, batch_size=64)
     actor = deterministic_actor(model, cfg)
     assert actor.output == "clip" and actor.obs_mean is not None
-    meta = {"id": "pend", "family": "acrobot", "env_id": "Pendulum-v1",
-            "instance": {"id": 0, "params": {}, "key": "k"}, "algorithm": "ppo", "hyperparameters": {},
-            "seed": 0, "timesteps": 512, "final_return": None, "n_train_episodes": 0,
-            "observation_space": SpaceSpec.of(venv.observation_space, bounds=False).model_dump(),
-            "action_space": SpaceSpec.of(venv.action_space, bounds=True).model_dump()}
-    entry = load_source(save_source(tmp_path, actor, meta))
-    raw = rng.normal(size=(1000, 3)) * 3
-    expected = model.predict(venv.normalize_obs(raw).astype(np.float32), deterministic=True)[0]
-    np.testing.assert_allclose(SourceBank([entry.actor])(raw)[:, 0], expected, atol=1e-5)
-    assert np.all(np.abs(SourceBank([entry.actor])(raw)) <= 2.0)
+    entry = load_source(save_source(tmp_path, actor, meta_for(family, params, cfg, entry_id="hop")))
+    assert entry.meta.obs_norm.enabled
+    raw = rng.normal(size=(1000, actor.obs_dim)) * 3
+    norm = find_vecnormalize(model.get_env())
+    expected = model.predict(norm.normalize_obs(raw).astype(np.float32), deterministic=True)[0]
+    got = SourceBank([entry.actor])(raw)[:, 0]
+    np.testing.assert_allclose(got, expected, atol=1e-5)
+    assert np.all(np.abs(got) <= 1.0)  # clipped to the action bounds
