@@ -270,7 +270,7 @@ def to_rich(rows: Sequence[dict[str, Any]], title: str | None = None):
     tables = []
     for part in by_budgets(rows):
         budgets, table = pivot(part)
-        t = Table(title=title or "mean training return (95% bootstrap CI, pivotal)")
+        t = Table(title=title or "mean training return (95% bootstrap CI, pivotal)", pad_edge=False)
         for col in ("env", "method", "runs"):
             t.add_column(col)
         for b in budgets:
