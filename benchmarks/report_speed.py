@@ -30,7 +30,8 @@ def write_runs(root: Path, n_runs: int, episodes: int, seed: int = 0) -> None:
         method, k = ("mlp", 0) if i % 2 else ("multipolar", 4)
         d = root / f"cartpole-{method}-k{k}-i{i}-s1"
         d.mkdir(parents=True)
-        cfg = {"name": d.name, "env": "cartpole", "method": method, "k": k, "seed": 1, "target": {"id": i}}
+        cfg = {"name": d.name, "env": "cartpole", "method": method, "k": k, "seed": 1, "target": {"id": i},
+               "timesteps": 100_000}
         (d / "config.json").write_text(json.dumps(cfg))
         (d / "status.json").write_text(json.dumps({"status": "done"}))
         log = EpisodeLog()

@@ -421,7 +421,13 @@ def sweep(
         raise UserError("--k and --source-sets must be at least 1")
     method_list, inst_set, family, cfg, zoo_obj = _targets_setup(methods, "--methods", instances_file, config, sets,
                                                                  timesteps, zoo)
-    ids = parse_names(pool, "--pool") if pool is not None else [m.id for m in zoo_obj.list(family.name)]
+    if pool is not None:
+        ids = parse_names(pool, "--pool")
+    else:
+        problems: list[str] = []
+        ids = [m.id for m in zoo_obj.list(family.name, problems)]
+        for p in problems:  # a file we cannot read may be of any family: say so, draw from the rest
+            err.print(f"warning: skipped {p}", markup=False, highlight=False, soft_wrap=True)
     entries = [zoo_obj.load(i) for i in ids]
     plan = sweep_lib.plan(family, [inst_set.get(t) for t in parse_ints(targets, "--targets")], method_list,
                           parse_ints(seeds, "--seeds"), cfg, entries, zoo_obj, runs, k, source_sets,

@@ -49,8 +49,13 @@ def atomic_write_json(path: str | os.PathLike, data: Any) -> Path:
 def check_output_dir(path: str | os.PathLike, option: str) -> None:
     """Fail before any work starts if `path` cannot be (or become) a folder we can write into."""
     existing = Path(path).absolute()
-    while not existing.exists():
-        existing = existing.parent
+    try:
+        while not existing.exists():  # exists() follows symlinks: a dangling one must not pass for "new"
+            if existing.is_symlink():
+                raise UserError(f"{option} {path}: {existing} is a symbolic link to nowhere (or a loop)")
+            existing = existing.parent
+    except OSError as e:  # e.g. a folder we may not look into
+        raise UserError(f"{option} {path}: {e.strerror or e}") from None
     if not existing.is_dir():
         raise UserError(f"{option} {path}: {existing} is a file, not a folder")
     if not os.access(existing, os.W_OK | os.X_OK):

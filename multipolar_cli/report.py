@@ -123,7 +123,17 @@ def _read_binary(path: str) -> Run:
         t, r = f.get_tensor("timestep"), f.get_tensor("return")
     return Run(name=meta["name"], env=meta["env"], method=meta["method"], k=int(meta["k"]), seed=int(meta["seed"]),
                target=int(meta["target"]), timesteps=t, returns=r, trained_steps=meta.get("trained_steps"),
-               budget=meta.get("budget", meta.get("trained_steps")), config=meta.get("config"))
+               budget=meta.get("budget") or _budget_from_config(path),
+               config=meta.get("config"))
+
+
+def _budget_from_config(episodes_path: str) -> int | None:
+    """Runs written before episodes.safetensors recorded the budget: their config.json has it."""
+    try:
+        with open(os.path.join(os.path.dirname(episodes_path), "config.json")) as f:
+            return json.load(f).get("timesteps")
+    except (OSError, ValueError):
+        return None
 
 
 def _read_text(run_dir: Path) -> Run:
@@ -155,13 +165,14 @@ def _method_key(method: str) -> tuple[int, str]:
 
 
 def default_budgets(runs: Iterable[Run]) -> dict[str, list[int]]:
-    """Per env, half and all of its largest training budget: every method of an env is scored at the
-    same step counts, and runs at the paper's budgets (e.g. Hopper's 2M) are not cut at CartPole's."""
-    largest: dict[str, int] = {}
+    """Per env, half and all of each training budget its runs have: every method of an env is scored
+    at the same step counts (n/a where a run did not train that far), and runs at the paper's budgets
+    (e.g. Hopper's 2M) are not cut at CartPole's."""
+    budgets: dict[str, set[int]] = {}
     for run in runs:
-        b = run.budget or (int(run.timesteps.max()) if run.timesteps.size else 0)
-        largest[run.env] = max(largest.get(run.env, 0), b)
-    return {env: sorted({max(b // 2, 1), max(b, 1)}) for env, b in largest.items()}
+        b = run.budget or run.trained_steps or (int(run.timesteps.max()) if run.timesteps.size else 1)
+        budgets.setdefault(run.env, set()).update({max(b // 2, 1), max(b, 1)})
+    return {env: sorted(b) for env, b in budgets.items()}
 
 
 def summarize(runs: Iterable[Run], at: Sequence[int] | None = None, n_resamples: int = 10_000,

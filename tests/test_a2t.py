@@ -110,7 +110,7 @@ def test_forced_attention_reproduces_that_source_through_the_policy(rng, family_
         obs = venv.step(act)[0]
     venv.close()
     if family.algorithm == "sac":
-        assert near_bounds < 30 * src.size  # most actions were compared exactly, not just clipped
+        assert near_bounds < 0.5 * 30 * src.size  # most actions were compared exactly, not just clipped
 
 
 def test_a2t_has_two_networks_of_the_baseline_architecture(rng):

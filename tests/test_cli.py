@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -34,8 +35,9 @@ def test_transfer_help_names_every_method():
     from multipolar_cli.heads import ALL_METHODS
 
     text = " ".join(run_cli("transfer", "--help", check=True).stdout.split())
-    for m in ALL_METHODS:
-        assert f"{m}," in text or f"{m} " in text, m
+    method_help = re.search(r"--method\s+<str>(.*?)--sources", text).group(1)  # the option's own help
+    listed = {w.strip(",()│") for w in method_help.split()}
+    assert set(ALL_METHODS) <= listed, set(ALL_METHODS) - listed
 
 
 def test_zoo_list_and_show(tiny_zoo):
@@ -357,6 +359,9 @@ def test_output_folders_that_are_files_are_refused_before_training(transfer_args
     assert_user_error(run_cli("zoo", "import", str(tiny_zoo["zoo"] / "cartpole-i0-s1.safetensors"),
                               "--zoo", str(afile)), "is a file, not a folder")
     assert afile.read_text() == "x" and sorted(tmp_path.iterdir()) == [afile]
+    dangling = tmp_path / "dangling"
+    dangling.symlink_to(tmp_path / "nowhere" / "x")
+    assert_user_error(run_cli(*transfer_args(**{"--runs": str(dangling / "runs")})), "symbolic link to nowhere")
 
 
 def test_empty_instances_file_is_refused(transfer_args, tiny_zoo, tmp_path):
@@ -385,3 +390,6 @@ def test_zoo_list_skips_and_names_entries_that_fail_the_check(tiny_zoo, tmp_path
     warnings = proc.stderr.strip().splitlines()
     assert len(warnings) == 2 and all(w.startswith("warning: skipped zoo entry") for w in warnings)
     assert "cartpole-bad" in warnings[0] and "does not match its id" in warnings[1]
+    plan = run_cli("sweep", "--instances", str(tiny_zoo["cartpole"]), "--targets", "4", "--methods", "multipolar",
+                   "--k", "1", "--source-sets", "1", "--zoo", str(zoo), "--dry-run", check=True)
+    assert plan.stdout.splitlines()[0].split("\t")[1] == "cartpole-i0-s1" and plan.stderr.count("warning: skipped") == 2

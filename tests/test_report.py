@@ -225,3 +225,26 @@ def test_report_process_imports_neither_scipy_nor_torch(tmp_path):
     assert proc.stderr.strip().splitlines()[-1] == "[]"
     (row,) = json.loads(proc.stdout)
     assert row["n_runs"] == 2 and row["mean"] == pytest.approx(1.5) and row["lo"] == pytest.approx(1.0)
+
+
+def test_default_budgets_cover_every_budget_of_an_env_and_old_runs(tmp_path):
+    """Methods of one env trained for different budgets are each scored at half and all of theirs;
+    a run folder from before episodes.safetensors recorded its budget takes it from config.json."""
+    from multipolar_cli.callbacks import EpisodeLog
+    from multipolar_cli.training import write_episodes
+
+    for name, method, steps in (("a", "mlp", 30_000), ("b", "multipolar", 100_000), ("old", "rpl", 60_000)):
+        d = tmp_path / name
+        d.mkdir()
+        cfg = {"name": name, "env": "cartpole", "method": method, "k": 1, "seed": 1, "target": {"id": 1},
+               "timesteps": steps}
+        (d / "config.json").write_text(json.dumps(cfg))
+        log = EpisodeLog()
+        log.rows = [(t, 0, 1.0, 10) for t in range(1_000, steps + 1, 1_000)]
+        # PPO trains whole rollouts: past the budget
+        write_episodes(d, log, cfg if name != "old" else {**cfg, "timesteps": None}, trained_steps=steps + 96)
+    rows = summarize(load_runs(tmp_path), n_resamples=1000)
+    scored = {(r["method"], r["at"]): r["n_runs"] for r in rows}
+    assert sorted({at for _, at in scored}) == [15_000, 30_000, 50_000, 60_000, 100_000]
+    assert scored[("mlp", 15_000)] == scored[("mlp", 30_000)] == 1 and scored[("mlp", 50_000)] == 0
+    assert scored[("multipolar", 100_000)] == 1 and scored[("rpl", 60_000)] == 1
