@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import json
-import sys
 import re
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Optional
 
 import typer
-
 from typer import Abort
 
 try:  # recent typer vendors click; older releases use click itself
@@ -358,8 +357,8 @@ def transfer(
     --method multipolar --timesteps 50000 --seed 1,2 --runs runs -j 2
     """
     from multipolar_cli.errors import UserError
-    from multipolar_cli.runner import run_jobs
     from multipolar_cli.fileio import check_output_dir
+    from multipolar_cli.runner import run_jobs
     from multipolar_cli.training import check_sources, make_transfer_job
 
     methods, inst_set, family, cfg, zoo_obj = _targets_setup(method, "--method", instances_file, config, sets,
@@ -524,7 +523,9 @@ def report(
     unreadable: list[str] = []
     # the CIs' process imports scipy.stats (~1 s) while this one reads the runs; main() may have started it
     with _early_ci.pop() if _early_ci else CIWorker() as cis:
-        from multipolar_cli import report as rep  # numpy and safetensors: after the child has started
+        from multipolar_cli import (
+            report as rep,  # numpy and safetensors: after the child has started
+        )
 
         loaded = rep.load_runs(runs, unreadable)
         if unreadable:
