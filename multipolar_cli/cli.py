@@ -523,9 +523,7 @@ def report(
     unreadable: list[str] = []
     # the CIs' process imports scipy.stats (~1 s) while this one reads the runs; main() may have started it
     with _early_ci.pop() if _early_ci else CIWorker() as cis:
-        from multipolar_cli import (
-            report as rep,  # numpy and safetensors: after the child has started
-        )
+        from multipolar_cli import report as rep  # numpy and safetensors: after the child has started
 
         loaded = rep.load_runs(runs, unreadable)
         if unreadable:
