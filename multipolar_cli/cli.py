@@ -503,10 +503,14 @@ def report(
     seed: Annotated[int, typer.Option("--seed", min=0, max=2**32 - 1, help="Bootstrap seed.")] = 0,
     plot: Annotated[Optional[Path], typer.Option("--plot", help="Also save learning curves (mean ± 1 s.e., "
                                                  "the paper's Figure 3) to this image file.")] = None,
+    paired: Annotated[Optional[str], typer.Option("--paired", help="Instead: each method's difference to this "
+                                                  "method on the same target and seed, e.g. --paired mlp.")] = None,
 ) -> None:
     """Mean training return per env x method x K with 95% pivotal bootstrap CIs (the paper's Table 7).
 
     Example: multipolar report runs --at 50000,100000 --format markdown --plot curves.png
+
+    Paired: multipolar report runs --paired mlp (mean difference, its CI, and the pairs won)
     """
     from multipolar_cli.ci_worker import CIWorker
     from multipolar_cli.errors import UserError
@@ -532,7 +536,10 @@ def report(
         for group in rep.mixed_groups(loaded):
             err.print(f"warning: {group} pools runs with different hyperparameters, budgets or instance files",
                       markup=False, highlight=False, soft_wrap=True)
-        rows = rep.summarize(loaded, budgets, resamples, confidence, seed, cis=cis)
+        if paired is not None:
+            rows = rep.paired(loaded, paired, budgets, resamples, confidence, seed, cis=cis)
+        else:
+            rows = rep.summarize(loaded, budgets, resamples, confidence, seed, cis=cis)
     if plot is not None:
         if plot.suffix.lower() not in (".png", ".pdf", ".svg"):
             raise UserError(f"--plot {plot}: use a .png, .pdf or .svg file name")

@@ -203,6 +203,47 @@ def summarize(runs: Iterable[Run], at: Sequence[int] | None = None, n_resamples:
     return rows
 
 
+def paired(runs: Iterable[Run], baseline: str, at: Sequence[int] | None = None, n_resamples: int = 10_000,
+           confidence: float = 0.95, seed: int = 0, cis: CIFunction = bootstrap_cis) -> list[dict[str, Any]]:
+    """Each method against `baseline` on the same (target, seed): per pair d = score - baseline's
+    score at each budget; per (env, method, K) group and budget the mean of d with its CI, the pairs
+    where d > 0 (`wins`) and `n_pairs`. Pairing removes the targets' own difficulty from the spread."""
+    runs = list(runs)
+    base: dict[tuple[str, int, int], Run] = {}
+    for r in runs:
+        if r.method == baseline:
+            if (r.env, r.target, r.seed) in base:
+                raise UserError(f"--paired {baseline}: several {baseline} runs for {r.env} target {r.target} "
+                                f"seed {r.seed}; pairing needs one")
+            base[(r.env, r.target, r.seed)] = r
+    if not base:
+        raise UserError(f"--paired {baseline}: no {baseline} runs to pair with")
+    per_env = default_budgets(runs) if at is None else None
+    groups: dict[tuple[str, str, int], list[Run]] = {}
+    for r in runs:
+        if r.method != baseline:
+            groups.setdefault((r.env, r.method, r.k), []).append(r)
+
+    def score(r: Run, n: int) -> float:
+        return run_score(r.timesteps, r.returns, n) if r.trained_steps is None or r.trained_steps >= n else math.nan
+
+    rows, samples = [], []
+    for env, method, k in sorted(groups, key=lambda g: (g[0], _method_key(g[1]), g[2])):
+        for n in (per_env[env] if per_env is not None else at):
+            diffs = [d for r in groups[(env, method, k)] if (b := base.get((env, r.target, r.seed))) is not None
+                     and not math.isnan(d := score(r, n) - score(b, n))]
+            if diffs:
+                samples.append(diffs)
+            rows.append({"env": env, "method": method, "K": k, "baseline": baseline, "at": int(n),
+                         "mean_diff": math.nan, "lo": math.nan, "hi": math.nan,
+                         "wins": sum(d > 0 for d in diffs), "n_pairs": len(diffs)})
+    scored = iter(cis(samples, n_resamples, confidence, seed) if samples else [])
+    for row in rows:
+        if row["n_pairs"]:
+            row["mean_diff"], row["lo"], row["hi"] = next(scored)
+    return rows
+
+
 def mixed_groups(runs: Iterable[Run]) -> list[str]:
     """(env, method, K) groups whose runs differ in hyperparameters, budget or instances file."""
     configs: dict[tuple[str, str, int], set[str]] = {}
@@ -222,6 +263,14 @@ def cell(row: dict[str, Any]) -> str:
     if math.isnan(row["lo"]):
         return f"{_num(row['mean'])} (n={row['n_runs']})"
     return f"{_num(row['mean'])} ({_num(row['lo'])}, {_num(row['hi'])})"
+
+
+def paired_cell(row: dict[str, Any]) -> str:
+    """mean difference (lo, hi), and the pairs it won."""
+    if not row["n_pairs"]:
+        return "n/a"
+    ci = "" if math.isnan(row["lo"]) else f" ({row['lo']:+.1f}, {row['hi']:+.1f})"
+    return f"{row['mean_diff']:+.1f}{ci}, {row['wins']}/{row['n_pairs']} won"
 
 
 def pivot(rows: Sequence[dict[str, Any]]) -> tuple[list[int], list[tuple[tuple[str, str, int], dict[int, dict]]]]:
@@ -247,22 +296,33 @@ def label(method: str, k: int) -> str:
     return method if method in ("mlp", "rpl") else f"{method} (K={k})"
 
 
+def _columns(rows: Sequence[dict[str, Any]]) -> tuple[str, str, Callable[[dict[str, Any]], str]]:
+    """(count column, count key, cell) for summary rows or `paired` rows."""
+    if rows and "baseline" in rows[0]:
+        return "pairs", "n_pairs", paired_cell
+    return "runs", "n_runs", cell
+
+
 def to_markdown(rows: Sequence[dict[str, Any]]) -> str:
+    count, key, fmt = _columns(rows)
     blocks = []
     for part in by_budgets(rows):
         budgets, table = pivot(part)
-        lines = ["| env | method | runs | " + " | ".join(f"{b:,}" for b in budgets) + " |",
+        lines = [f"| env | method | {count} | " + " | ".join(f"{b:,}" for b in budgets) + " |",
                  "|---|---|---|" + "---|" * len(budgets)]
         for (env, method, k), by_at in table:
-            n = max(r["n_runs"] for r in by_at.values())
-            lines.append(f"| {env} | {label(method, k)} | {n} | " + " | ".join(cell(by_at[b]) for b in budgets) + " |")
+            n = max(r[key] for r in by_at.values())
+            lines.append(f"| {env} | {label(method, k)} | {n} | " + " | ".join(fmt(by_at[b]) for b in budgets) + " |")
         blocks.append("\n".join(lines) + "\n")
     return "\n".join(blocks)
 
 
 def to_csv(rows: Sequence[dict[str, Any]]) -> str:
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=["env", "method", "K", "at", "mean", "lo", "hi", "n_runs"], lineterminator="\n")
+    fields = ["env", "method", "K", "at", "mean", "lo", "hi", "n_runs"]
+    if rows and "baseline" in rows[0]:
+        fields = ["env", "method", "K", "baseline", "at", "mean_diff", "lo", "hi", "wins", "n_pairs"]
+    w = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
     w.writeheader()
     w.writerows(rows)
     return buf.getvalue()
@@ -278,16 +338,20 @@ def to_rich(rows: Sequence[dict[str, Any]], title: str | None = None):
     from rich.console import Group
     from rich.table import Table
 
+    count, key, fmt = _columns(rows)
+    if title is None:
+        title = "mean training return (95% bootstrap CI, pivotal)" if key == "n_runs" else \
+            f"difference to {rows[0]['baseline']} on the same target and seed (95% bootstrap CI, pivotal; pairs won)"
     tables = []
     for part in by_budgets(rows):
         budgets, table = pivot(part)
-        t = Table(title=title or "mean training return (95% bootstrap CI, pivotal)", pad_edge=False)
-        for col in ("env", "method", "runs"):
+        t = Table(title=title, pad_edge=False)
+        for col in ("env", "method", count):
             t.add_column(col)
         for b in budgets:
             t.add_column(f"{b:,} steps", justify="right")
         for (env, method, k), by_at in table:
-            n = max(r["n_runs"] for r in by_at.values())
-            t.add_row(env, label(method, k), str(n), *(cell(by_at[b]) for b in budgets))
+            n = max(r[key] for r in by_at.values())
+            t.add_row(env, label(method, k), str(n), *(fmt(by_at[b]) for b in budgets))
         tables.append(t)
     return tables[0] if len(tables) == 1 else Group(*tables)

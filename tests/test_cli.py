@@ -102,6 +102,12 @@ def test_transfer_and_report_end_to_end(tiny_zoo, tmp_path):
     assert "multipolar (K=4)" in md
     table = run_cli("report", str(runs), "--at", "600", check=True).stdout
     assert "mlp" in table and "(" in table
+    pairs = json.loads(run_cli("report", str(runs), "--at", "600", "--paired", "mlp", "--format", "json",
+                               check=True).stdout)
+    # mlp ran on target 4, seed 1 only: one pair per method, no CI from a single difference
+    assert {(r["method"], r["n_pairs"]) for r in pairs} == {("rpl", 1), ("multipolar", 1)}
+    assert all(r["baseline"] == "mlp" and r["lo"] is None for r in pairs)
+    assert_user_error(run_cli("report", str(runs), "--paired", "a2t"), "no a2t runs")
 
 
 def test_same_seed_same_run(tiny_zoo, tmp_path):

@@ -10,7 +10,8 @@ import pytest
 from scipy import stats
 
 from multipolar_cli.errors import UserError
-from multipolar_cli.report import Run, bootstrap_ci, load_runs, run_score, summarize, to_csv, to_json, to_markdown
+from multipolar_cli.report import (Run, bootstrap_ci, load_runs, paired, run_score, summarize, to_csv, to_json,
+                                   to_markdown)
 
 
 def test_run_score_includes_the_episode_ending_exactly_at_the_cutoff():
@@ -248,3 +249,29 @@ def test_default_budgets_cover_every_budget_of_an_env_and_old_runs(tmp_path):
     assert sorted({at for _, at in scored}) == [15_000, 30_000, 50_000, 60_000, 100_000]
     assert scored[("mlp", 15_000)] == scored[("mlp", 30_000)] == 1 and scored[("mlp", 50_000)] == 0
     assert scored[("multipolar", 100_000)] == 1 and scored[("rpl", 60_000)] == 1
+
+
+def test_paired_differences_match_the_same_target_and_seed(rng):
+    runs, expected = [], []
+    for target in range(6):
+        for seed in (1, 2):
+            t = np.array([10.0, 20.0, 30.0])
+            base = rng.normal(100 * target, 5, size=3)  # targets differ far more than the methods
+            runs.append(Run("m", "cartpole", "mlp", 0, seed, target, t, base))
+            shift = 3.0 if (target, seed) != (0, 1) else -1.0
+            runs.append(Run("p", "cartpole", "multipolar", 4, seed, target, t, base + shift))
+            expected.append(shift)
+    runs.append(Run("lonely", "cartpole", "multipolar", 4, 9, 0, np.array([10.0]), np.array([1e6])))  # no partner
+    (row,) = paired(runs, "mlp", [30], n_resamples=1000)
+    assert row["n_pairs"] == 12 and row["wins"] == 11
+    assert row["mean_diff"] == pytest.approx(np.mean(expected))
+    assert row["lo"] <= row["mean_diff"] <= row["hi"] and row["hi"] - row["lo"] < 5  # the targets' spread cancels
+    unpaired = {r["method"]: r for r in summarize(runs[:-1], [30], n_resamples=1000)}
+    lo, hi = unpaired["multipolar"]["lo"], unpaired["multipolar"]["hi"]
+    assert hi - lo > 100  # the same data unpaired: the spread of the targets dominates
+    assert "11/12 won" in to_markdown([row]) and "| pairs |" in to_markdown([row])
+    assert to_csv([row]).splitlines()[0] == "env,method,K,baseline,at,mean_diff,lo,hi,wins,n_pairs"
+    with pytest.raises(UserError, match="several mlp runs"):
+        paired(runs + [Run("dup", "cartpole", "mlp", 0, 1, 0, np.array([10.0]), np.array([1.0]))], "mlp", [30])
+    with pytest.raises(UserError, match="no rpl runs"):
+        paired(runs, "rpl", [30])
