@@ -223,6 +223,8 @@ def paired(runs: Iterable[Run], baseline: str, at: Sequence[int] | None = None, 
     for r in runs:
         if r.method != baseline:
             groups.setdefault((r.env, r.method, r.k), []).append(r)
+    if not groups:
+        raise UserError(f"--paired {baseline}: no runs of another method to compare with it")
 
     def score(r: Run, n: int) -> float:
         return run_score(r.timesteps, r.returns, n) if r.trained_steps is None or r.trained_steps >= n else math.nan

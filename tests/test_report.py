@@ -275,3 +275,5 @@ def test_paired_differences_match_the_same_target_and_seed(rng):
         paired(runs + [Run("dup", "cartpole", "mlp", 0, 1, 0, np.array([10.0]), np.array([1.0]))], "mlp", [30])
     with pytest.raises(UserError, match="no rpl runs"):
         paired(runs, "rpl", [30])
+    with pytest.raises(UserError, match="no runs of another method"):
+        paired([r for r in runs if r.method == "mlp"], "mlp", [30])
