@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import sys
 from pathlib import Path
@@ -32,10 +33,12 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-zoo_app = typer.Typer(help="Inspect the zoo of source policies.", no_args_is_help=True)
+zoo_app = typer.Typer(help="Inspect the zoo of source policies.\n\nExample: multipolar zoo list --env cartpole",
+                      no_args_is_help=True)
 app.add_typer(zoo_app, name="zoo")
 
-out = Console()  # results (tables, JSON) go to stdout
+# results (tables, JSON) go to stdout; piped into a file they are not cut to rich's default 80 columns
+out = Console(width=None if sys.stdout.isatty() or "COLUMNS" in os.environ else 160)
 err = Console(stderr=True)  # progress and messages go to stderr
 
 MAX_SEED = 2**32 - 1  # numpy's and SB3's seed range
@@ -108,14 +111,16 @@ def envs_cmd(as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")
                 for f in FAMILIES.values()]
         print(json.dumps(data, indent=2))
         return
-    t = Table(title="environment families")
-    for c in ("env", "gymnasium id", "algo", "paper", "parameter", "range", "meaning"):
-        t.add_column(c)
-    for f in FAMILIES.values():
-        for i, p in enumerate(f.params):
-            head = (f.name, f.env_id, f.algorithm, f.paper_table) if i == 0 else ("", "", "", "")
-            t.add_row(*head, p.name, f"[{p.low:g}, {p.high:g}]", p.doc)
-    out.print(t)
+    from rich.text import Text
+
+    for f in FAMILIES.values():  # one table per family: three columns fit a terminal
+        t = Table(title=f"{f.name}: {f.env_id}, {f.algorithm.upper()}, paper {f.paper_table}", title_justify="left")
+        t.add_column("parameter", no_wrap=True)
+        t.add_column("range", no_wrap=True)
+        t.add_column("meaning")
+        for p in f.params:  # Text: the docs' units, e.g. [m], are not rich markup
+            t.add_row(p.name, Text(f"[{p.low:g}, {p.high:g}]"), Text(p.doc))
+        out.print(t)
 
 
 @app.command("sample-envs")
@@ -141,7 +146,7 @@ def sample_envs(
 def train_source(
     instances_file: Annotated[Path, typer.Option("--instances", help="Instances JSON (from sample-envs).")],
     ids: Annotated[str, typer.Option("--ids", help="Instance ids: 0,1,2 or 0-7.")],
-    seeds: Annotated[str, typer.Option("--seeds", help="Training seeds: 1,2.")] = "1",
+    seeds: Annotated[str, typer.Option("--seeds", "--seed", help="Training seeds: 1,2.")] = "1",
     timesteps: Annotated[Optional[int], typer.Option("--timesteps", help="Budget (default: the paper's).")] = None,
     zoo: ZooOpt = None,
     jobs: JobsOpt = 1,
@@ -216,11 +221,11 @@ def zoo_list(
         print(json.dumps(rows, indent=2))
         return
     t = Table(title=f"zoo {z.root} ({len(rows)} sources)")
-    for c in ("id", "env", "instance", "seed", "algo", "timesteps", "final return"):
-        t.add_column(c, no_wrap=c in ("id", "env"))
+    # the id is <env>-i<instance>-s<seed>; --json has every field
+    for c in ("id", "algo", "timesteps", "final return"):
+        t.add_column(c, no_wrap=True, justify="left" if c in ("id", "algo") else "right")
     for r in rows:
-        t.add_row(r["id"], r["env"], str(r["instance_id"]), str(r["seed"]), r["algorithm"],
-                  f"{r['timesteps']:,}", _fmt(r["final_return"]))
+        t.add_row(r["id"], r["algorithm"], f"{r['timesteps']:,}", _fmt(r["final_return"]))
     out.print(t)
 
 
@@ -334,13 +339,13 @@ def _targets_setup(methods: str, flag: str, instances_file: Path, config: Option
 @app.command("transfer")
 def transfer(
     instances_file: Annotated[Path, typer.Option("--instances", help="Instances JSON holding the target.")],
-    target: Annotated[str, typer.Option("--target", help="Target instance id(s): 8 or 8,9 or 8-15.")],
-    method: Annotated[str, typer.Option("--method", help="mlp, rpl, multipolar, multipolar-fixed-agg, "
+    target: Annotated[str, typer.Option("--target", "--targets", help="Target instance id(s): 8 or 8,9 or 8-15.")],
+    method: Annotated[str, typer.Option("--method", "--methods", help="mlp, rpl, multipolar, multipolar-fixed-agg, "
                                         "multipolar-no-aux-state, a2t (comma list: each runs). "
                                         "mlp ignores --sources; rpl uses the first one.")] = "multipolar",
     sources: Annotated[Optional[str], typer.Option("--sources", help="Zoo ids: a,b,c,d (not for mlp).")] = None,
     timesteps: Annotated[Optional[int], typer.Option("--timesteps", help="Budget (default: the paper's).")] = None,
-    seed: Annotated[str, typer.Option("--seed", help="Seed(s): 1 or 1,2,3.")] = "1",
+    seed: Annotated[str, typer.Option("--seed", "--seeds", help="Seed(s): 1 or 1,2,3.")] = "1",
     runs: Annotated[Path, typer.Option("--runs", help="Folder for run folders.")] = Path("runs"),
     zoo: ZooOpt = None,
     jobs: JobsOpt = 1,
@@ -385,12 +390,12 @@ def transfer(
 @app.command("sweep")
 def sweep(
     instances_file: Annotated[Path, typer.Option("--instances", help="Instances JSON holding the targets.")],
-    targets: Annotated[str, typer.Option("--targets", help="Target instance ids: 8-15.")],
-    methods: Annotated[str, typer.Option("--methods", help="Comma list, e.g. mlp,rpl,a2t,multipolar.")]
+    targets: Annotated[str, typer.Option("--targets", "--target", help="Target instance ids: 8-15.")],
+    methods: Annotated[str, typer.Option("--methods", "--method", help="Comma list, e.g. mlp,rpl,a2t,multipolar.")]
     = "mlp,rpl,a2t,multipolar",
     k: Annotated[int, typer.Option("--k", help="Sources per set (K).")] = 4,
     source_sets: Annotated[int, typer.Option("--source-sets", help="Random source sets per target.")] = 3,
-    seeds: Annotated[str, typer.Option("--seeds", help="Training seeds: 1,2,3.")] = "1,2,3",
+    seeds: Annotated[str, typer.Option("--seeds", "--seed", help="Training seeds: 1,2,3.")] = "1,2,3",
     timesteps: Annotated[Optional[int], typer.Option("--timesteps", help="Budget (default: the paper's).")] = None,
     runs: Annotated[Path, typer.Option("--runs", help="Folder for run folders.")] = Path("runs"),
     zoo: ZooOpt = None,
@@ -448,8 +453,9 @@ def _print_runs(outcomes, budget: int) -> None:
     if not done:
         return
     t = Table(title=f"runs (in {Path(done[0]['path']).parent})")
-    for c in ("run", f"mean training return, first {budget:,} steps", "last 100 episodes"):
-        t.add_column(c)
+    t.add_column("run", no_wrap=True)  # the name is the folder to pass to `evaluate`: never cut
+    for c in (f"mean return, first {budget:,} steps", "last 100 episodes"):
+        t.add_column(c, justify="right")
     for r in done:
         steps, returns = read_episodes(Path(r["path"]) / "episodes.csv")
         t.add_row(r["name"], _fmt(run_score(steps, returns, budget)), _fmt(r["final_return"]))
@@ -529,7 +535,11 @@ def report(
     with _early_ci.pop() if _early_ci else CIWorker() as cis:
         from multipolar_cli import report as rep  # numpy and safetensors: after the child has started
 
-        loaded = rep.load_runs(runs, unreadable)
+        duplicates: list[str] = []
+        loaded = rep.load_runs(runs, unreadable, duplicates)
+        if duplicates:
+            err.print(f"warning: {len(duplicates)} run(s) found in more than one folder, counted once, "
+                      f"e.g. {duplicates[0]}", markup=False, highlight=False, soft_wrap=True)
         if unreadable:
             err.print(f"warning: skipped {len(unreadable)} unreadable run folder(s), e.g. {unreadable[0]}",
                       markup=False, highlight=False, soft_wrap=True)
@@ -540,6 +550,11 @@ def report(
             rows = rep.paired(loaded, paired, budgets, resamples, confidence, seed, cis=cis)
         else:
             rows = rep.summarize(loaded, budgets, resamples, confidence, seed, cis=cis)
+    empty = [f"{r['env']} {r['method']} at {r['at']:,}" for r in rows if not r.get("n_runs", r.get("n_pairs"))]
+    if empty:  # n/a cells: say why, once
+        err.print(f"warning: n/a where no run trained that far or finished an episode by then: {', '.join(empty[:4])}"
+                  + (f" and {len(empty) - 4} more" if len(empty) > 4 else ""), markup=False, highlight=False,
+                  soft_wrap=True)
     if plot is not None:
         if plot.suffix.lower() not in (".png", ".pdf", ".svg"):
             raise UserError(f"--plot {plot}: use a .png, .pdf or .svg file name")
@@ -577,8 +592,6 @@ def main() -> None:
     if sys.argv[1:2] == ["report"]:
         # report's wall time is mostly its CI process importing scipy.stats: start it before typer
         # parses the arguments (~0.3 s, most of it importing pydantic); unused, it is stopped below
-        import os
-
         from multipolar_cli.ci_worker import ONE_BLAS_THREAD, CIWorker
 
         for var, n in ONE_BLAS_THREAD.items():  # nor does this process call BLAS (numpy not yet imported)
@@ -609,4 +622,6 @@ def main() -> None:
     finally:
         while _early_ci:
             _early_ci.pop().close()
+    if rc == 130:  # typer turns Ctrl-C into exit code 130
+        err.print("interrupted (unfinished runs were removed; finished ones are kept)", markup=False)
     sys.exit(rc if isinstance(rc, int) else 0)

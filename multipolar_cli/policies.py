@@ -13,6 +13,8 @@ latent h_vf(s_t); the action net is the transfer head, F = head(h, A_t). The cri
 
 from __future__ import annotations
 
+import warnings
+
 from typing import Any
 
 import numpy as np
@@ -124,7 +126,9 @@ class MultipolarPolicy(ActorCriticPolicy):
                                                   self.activation_fn, policy_branches(self.method), self.device)
 
     def _build(self, lr_schedule) -> None:
-        super()._build(lr_schedule)
+        with warnings.catch_warnings():  # without a state branch (no-aux-state) SB3's own action net,
+            warnings.filterwarnings("ignore", "Initializing zero-element tensors")  # replaced below, is 0 x D
+            super()._build(lr_schedule)
         k, d = self.observation_space["sources"].shape
         # The transfer head replaces the plain linear action net SB3 just built; its own init
         # (theta_agg = 1, last layers with gain 0.01) must survive, so it comes after.

@@ -90,11 +90,14 @@ def bootstrap_cis(samples: Sequence[Sequence[float]], n_resamples: int = 10_000,
             return list(pool.map(one, samples))
 
 
-def load_runs(root: str | Path, unreadable: list[str] | None = None) -> list[Run]:
+def load_runs(root: str | Path, unreadable: list[str] | None = None,
+              duplicates: list[str] | None = None) -> list[Run]:
     """Every finished run under `root` (a run folder appears only once complete: `.partial-*` until then).
 
     Reads each run's episodes.safetensors (one small file); falls back to config.json + episodes.csv.
-    Folders that look like runs but cannot be read are listed in `unreadable`.
+    Folders that look like runs but cannot be read are listed in `unreadable`. A run found twice
+    (the same name: the same everything that determines it, e.g. a copied folder) counts once; the
+    extra copies are listed in `duplicates`.
     """
     root = Path(root)
     if not root.is_dir():
@@ -114,7 +117,14 @@ def load_runs(root: str | Path, unreadable: list[str] | None = None) -> list[Run
                 unreadable.append(f"{dirpath}: {type(e).__name__}: {e}")
     if not runs:
         raise UserError(f"no finished runs under {root}")
-    return runs
+    unique: dict[str, Run] = {}
+    for run in runs:
+        if run.name in unique:
+            if duplicates is not None:
+                duplicates.append(run.name)
+        else:
+            unique[run.name] = run
+    return list(unique.values())
 
 
 def _read_binary(path: str) -> Run:

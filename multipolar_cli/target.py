@@ -76,6 +76,8 @@ def deterministic_action(policy: BasePolicy, obs: np.ndarray | dict[str, np.ndar
 def load_target(run_dir: str | Path, zoo: str | Path | None = None) -> Target:
     run_dir = Path(run_dir)
     path = run_dir / "policy.safetensors"
+    if not run_dir.is_dir():
+        raise UserError(f"run folder {run_dir} does not exist")
     if not path.is_file():
         raise UserError(f"{run_dir} holds no policy.safetensors (not a finished run folder)")
     try:

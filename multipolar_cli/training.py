@@ -155,7 +155,17 @@ class SourceJob:
 
     @property
     def total_steps(self) -> int:
-        return int(self.config["timesteps"])
+        return steps_trained(self.config)
+
+
+def steps_trained(config: dict) -> int:
+    """The env steps a run of this config trains: PPO collects whole rollouts of n_steps x n_envs,
+    so SB3 goes past a budget that is not a multiple of that (a run still counts at its budget)."""
+    budget = int(config["timesteps"])
+    if config.get("algorithm") != "ppo":
+        return budget
+    rollout = int(config["n_steps"]) * int(config["n_envs"])
+    return -(-budget // rollout) * rollout
 
 
 def source_id(family: str, instance_id: int, seed: int) -> str:
@@ -220,7 +230,7 @@ class TransferJob:
 
     @property
     def total_steps(self) -> int:
-        return int(self.config["timesteps"])
+        return steps_trained(self.config)
 
 
 def check_sources(family: EnvFamily, target: Instance, entries: Sequence[ZooEntry], method: str,
@@ -334,6 +344,9 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
                   "wall_seconds": round(time.monotonic() - t0, 2),
                   "final_return": episodes.recent_mean(100)}
         atomic_write_json(work / "status.json", status)
+    except KeyboardInterrupt:  # the user stopped it: nothing to inspect, nothing left behind
+        shutil.rmtree(work, ignore_errors=True)
+        raise
     except BaseException as e:
         atomic_write_json(work / "status.json", {"status": "failed", "started": started, "error": str(e)})
         raise

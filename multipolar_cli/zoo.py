@@ -240,7 +240,8 @@ class Zoo:
     """A directory of `<id>.safetensors` entries."""
 
     def __init__(self, root: str | Path | None = None):
-        self.root = Path(root) if root is not None else shipped_zoo()
+        # absolute: a run folder records it, and must find its sources from any working directory
+        self.root = Path(root).absolute() if root is not None else shipped_zoo()
 
     def path(self, entry_id: str) -> Path:
         if not re.match(ID_PATTERN, entry_id):

@@ -35,9 +35,16 @@ def test_transfer_help_names_every_method():
     from multipolar_cli.heads import ALL_METHODS
 
     text = " ".join(run_cli("transfer", "--help", check=True).stdout.split())
-    method_help = re.search(r"--method\s+<str>(.*?)--sources", text).group(1)  # the option's own help
+    method_help = re.search(r"--method,--methods\s+<str>(.*?)--sources", text).group(1)  # the option's help
     listed = {w.strip(",()│") for w in method_help.split()}
     assert set(ALL_METHODS) <= listed, set(ALL_METHODS) - listed
+
+
+def test_envs_table_keeps_units_and_full_parameter_names():
+    text = run_cli("envs", check=True).stdout
+    assert "`length` [m]" in text and "[kg]" in text  # units are text, not rich markup
+    for name in ("side_engine_height", "side_engine_power", "side_engine_away"):
+        assert name in text
 
 
 def test_zoo_list_and_show(tiny_zoo):
@@ -399,3 +406,32 @@ def test_zoo_list_skips_and_names_entries_that_fail_the_check(tiny_zoo, tmp_path
     plan = run_cli("sweep", "--instances", str(tiny_zoo["cartpole"]), "--targets", "4", "--methods", "multipolar",
                    "--k", "1", "--source-sets", "1", "--zoo", str(zoo), "--dry-run", check=True)
     assert plan.stdout.splitlines()[0].split("\t")[1] == "cartpole-i0-s1" and plan.stderr.count("warning: skipped") == 2
+
+
+def test_a_run_with_a_relative_zoo_loads_from_anywhere_and_aliases_work(tiny_zoo, tmp_path):
+    import shutil
+
+    shutil.copytree(tiny_zoo["zoo"], tmp_path / "myzoo")
+    proc = run_cli("transfer", "--instances", str(tiny_zoo["cartpole"]), "--targets", "4", "--methods", "rpl",
+                   "--sources", tiny_zoo["sources"][0], "--zoo", "myzoo", "--timesteps", "256", "--seeds", "1",
+                   "--runs", "runs", "--set", "n_envs=2", "--set", "batch_size=64", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    (run,) = (tmp_path / "runs").iterdir()
+    assert json.loads((run / "config.json").read_text())["zoo"] == str(tmp_path / "myzoo")
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    rows = json.loads(run_cli("evaluate", str(run), "--episodes", "1", "--json", cwd=elsewhere, check=True).stdout)
+    assert len(rows) == 1
+
+
+def test_report_counts_a_copied_run_once(tiny_zoo, tmp_path):
+    import shutil
+
+    runs = tmp_path / "runs"
+    run_cli("transfer", "--instances", str(tiny_zoo["cartpole"]), "--target", "4", "--method", "mlp",
+            "--timesteps", "256", "--runs", str(runs / "a"), "--set", "n_envs=2", "--set", "batch_size=64", check=True)
+    (run,) = (runs / "a").iterdir()
+    shutil.copytree(run, runs / "b" / run.name)
+    proc = run_cli("report", str(runs), "--at", "256", "--format", "json", check=True)
+    assert json.loads(proc.stdout)[0]["n_runs"] == 1
+    assert "1 run(s) found in more than one folder" in proc.stderr

@@ -139,3 +139,32 @@ def test_foreach_adam_trains_bitwise_like_sb3_default(rng, monkeypatch, family_n
     assert not any(o.param_groups[0]["foreach"] for o in ref_opts)
     assert [o.param_groups[0]["eps"] for o in opts] == [o.param_groups[0]["eps"] for o in ref_opts]
     assert th.equal(ours, reference)
+
+
+def test_ppo_budgets_round_up_to_whole_rollouts_and_the_progress_says_so():
+    from multipolar_cli.training import steps_trained
+
+    assert steps_trained({"algorithm": "ppo", "timesteps": 1000, "n_steps": 256, "n_envs": 16}) == 4096
+    assert steps_trained({"algorithm": "ppo", "timesteps": 8192, "n_steps": 256, "n_envs": 16}) == 8192
+    assert steps_trained({"algorithm": "sac", "timesteps": 1000, "n_envs": 1}) == 1000
+
+
+def test_an_interrupted_run_leaves_nothing_behind(tmp_path):
+    from multipolar_cli import training
+    from multipolar_cli.config import resolve
+    from multipolar_cli.envs import get_family
+    from multipolar_cli.instances import read
+    from multipolar_cli.zoo import Zoo, shipped_zoo
+
+    family = get_family("cartpole")
+    target = read(shipped_zoo() / "instances" / "cartpole.json").get(8)
+    cfg = resolve(family, {"n_envs": 2, "batch_size": 64}, 2048)
+    job = training.make_transfer_job(family, target, "mlp", 1, cfg, [], Zoo(), tmp_path)
+
+    def interrupt(steps, mean_return):
+        if steps > 0:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        training.run_transfer(job, interrupt)
+    assert list(tmp_path.iterdir()) == []
