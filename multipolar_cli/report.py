@@ -185,6 +185,30 @@ def default_budgets(runs: Iterable[Run]) -> dict[str, list[int]]:
     return {env: sorted(b) for env, b in budgets.items()}
 
 
+def score_at(run: Run, n: int) -> float:
+    """`run_score` at budget n, NaN for a run that did not train that far."""
+    return run_score(run.timesteps, run.returns, n) if run.trained_steps is None or run.trained_steps >= n else math.nan
+
+
+def _grouped(runs: Iterable[Run]) -> list[tuple[tuple[str, str, int], list[Run]]]:
+    """The runs by (env, method, K), in the table's order."""
+    groups: dict[tuple[str, str, int], list[Run]] = {}
+    for run in runs:
+        groups.setdefault((run.env, run.method, run.k), []).append(run)
+    return sorted(groups.items(), key=lambda g: (g[0][0], _method_key(g[0][1]), g[0][2]))
+
+
+def _scored(rows: list[dict[str, Any]], samples: list[list[float]], mean_key: str, count_key: str, cis: CIFunction,
+            n_resamples: int, confidence: float, seed: int) -> list[dict[str, Any]]:
+    """Fill each row's (mean_key, lo, hi) from its sample: all CIs in one call, which may run them
+    side by side (rows with count 0 have no sample and stay NaN)."""
+    scored = iter(cis(samples, n_resamples, confidence, seed) if samples else [])
+    for row in rows:
+        if row[count_key]:
+            row[mean_key], row["lo"], row["hi"] = next(scored)
+    return rows
+
+
 def summarize(runs: Iterable[Run], at: Sequence[int] | None = None, n_resamples: int = 10_000,
               confidence: float = 0.95, seed: int = 0, cis: CIFunction = bootstrap_cis) -> list[dict[str, Any]]:
     """One row per (env, method, K) group and budget: mean, lo, hi, n_runs (the runs that trained at
@@ -192,25 +216,15 @@ def summarize(runs: Iterable[Run], at: Sequence[int] | None = None, n_resamples:
     of each env's budget (`default_budgets`). `cis` computes the intervals."""
     runs = list(runs)
     per_env = default_budgets(runs) if at is None else None
-    groups: dict[tuple[str, str, int], list[Run]] = {}
-    for run in runs:
-        groups.setdefault((run.env, run.method, run.k), []).append(run)
     rows, samples = [], []
-    for env, method, k in sorted(groups, key=lambda g: (g[0], _method_key(g[1]), g[2])):
-        members = groups[(env, method, k)]
+    for (env, method, k), members in _grouped(runs):
         for n in (per_env[env] if per_env is not None else at):
-            reached = [r for r in members if r.trained_steps is None or r.trained_steps >= n]
-            scores = [s for r in reached if not math.isnan(s := run_score(r.timesteps, r.returns, n))]
+            scores = [s for r in members if not math.isnan(s := score_at(r, n))]
             if scores:
                 samples.append(scores)
             rows.append({"env": env, "method": method, "K": k, "at": int(n),
                          "mean": math.nan, "lo": math.nan, "hi": math.nan, "n_runs": len(scores)})
-    # every group's scores first, then all their CIs in one call, which may run them side by side
-    scored = iter(cis(samples, n_resamples, confidence, seed) if samples else [])
-    for row in rows:
-        if row["n_runs"]:
-            row["mean"], row["lo"], row["hi"] = next(scored)
-    return rows
+    return _scored(rows, samples, "mean", "n_runs", cis, n_resamples, confidence, seed)
 
 
 def paired(runs: Iterable[Run], baseline: str, at: Sequence[int] | None = None, n_resamples: int = 10_000,
@@ -228,32 +242,21 @@ def paired(runs: Iterable[Run], baseline: str, at: Sequence[int] | None = None, 
             base[(r.env, r.target, r.seed)] = r
     if not base:
         raise UserError(f"--paired {baseline}: no {baseline} runs to pair with")
-    per_env = default_budgets(runs) if at is None else None
-    groups: dict[tuple[str, str, int], list[Run]] = {}
-    for r in runs:
-        if r.method != baseline:
-            groups.setdefault((r.env, r.method, r.k), []).append(r)
+    groups = _grouped(r for r in runs if r.method != baseline)
     if not groups:
         raise UserError(f"--paired {baseline}: no runs of another method to compare with it")
-
-    def score(r: Run, n: int) -> float:
-        return run_score(r.timesteps, r.returns, n) if r.trained_steps is None or r.trained_steps >= n else math.nan
-
+    per_env = default_budgets(runs) if at is None else None
     rows, samples = [], []
-    for env, method, k in sorted(groups, key=lambda g: (g[0], _method_key(g[1]), g[2])):
+    for (env, method, k), members in groups:
         for n in (per_env[env] if per_env is not None else at):
-            diffs = [d for r in groups[(env, method, k)] if (b := base.get((env, r.target, r.seed))) is not None
-                     and not math.isnan(d := score(r, n) - score(b, n))]
+            diffs = [d for r in members if (b := base.get((env, r.target, r.seed))) is not None
+                     and not math.isnan(d := score_at(r, n) - score_at(b, n))]
             if diffs:
                 samples.append(diffs)
             rows.append({"env": env, "method": method, "K": k, "baseline": baseline, "at": int(n),
                          "mean_diff": math.nan, "lo": math.nan, "hi": math.nan,
                          "wins": sum(d > 0 for d in diffs), "n_pairs": len(diffs)})
-    scored = iter(cis(samples, n_resamples, confidence, seed) if samples else [])
-    for row in rows:
-        if row["n_pairs"]:
-            row["mean_diff"], row["lo"], row["hi"] = next(scored)
-    return rows
+    return _scored(rows, samples, "mean_diff", "n_pairs", cis, n_resamples, confidence, seed)
 
 
 def mixed_groups(runs: Iterable[Run]) -> list[str]:
