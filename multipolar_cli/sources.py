@@ -85,8 +85,12 @@ class SourceActor:
 
 
 def normalize_obs(obs: np.ndarray, mean: np.ndarray, std: np.ndarray, clip: float | np.ndarray) -> np.ndarray:
-    """SB3 VecNormalize's arithmetic (float64, divided by std = sqrt(var + eps), clipped), as float32."""
-    return np.clip((obs - mean) / std, -clip, clip).astype(np.float32)
+    """SB3 VecNormalize's arithmetic (float64, divided by std = sqrt(var + eps), clipped), as float32.
+    In place on the one fresh array `obs - mean`: this runs on every env step (the source bank)."""
+    z = obs - mean
+    z /= std
+    np.clip(z, -clip, clip, out=z)
+    return z.astype(np.float32)
 
 
 class _StackedMLP:
@@ -134,10 +138,7 @@ class _StackedMLP:
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         """(N, obs_dim) raw observations -> (N, G, D) actions."""
         if self.normalized:  # each source sees the observation normalised with its own statistics
-            z = obs[None] - self.mean  # float64, as VecNormalize computes it
-            z /= self.std
-            np.clip(z, -self.clip, self.clip, out=z)
-            h = np.matmul(z.astype(np.float32), self.weights[0])
+            h = np.matmul(normalize_obs(obs[None], self.mean, self.std, self.clip), self.weights[0])
         else:
             # (N, G*H) -> (G, N, H); the activation below makes it contiguous
             h = (obs.astype(np.float32, copy=False) @ self.w1_joint).reshape(len(obs), self.n, self.hidden0)
