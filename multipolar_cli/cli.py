@@ -60,8 +60,8 @@ def parse_ints(text: str, what: str, ranges: bool = True) -> list[int]:
         raise UserError(f"{what}: empty or malformed list {text!r} (expected e.g. {example})")
     values: list[int] = []
     for p in parts:
-        m = re.fullmatch(r"(\d+)(?:-(\d+))?" if ranges else r"(\d+)()", p)
-        if m is None or (m.group(2) and int(m.group(2)) < int(m.group(1))):
+        m = re.fullmatch(r"(\d+)(?:-(\d+))?", p)
+        if m is None or (m.group(2) is not None and (not ranges or int(m.group(2)) < int(m.group(1)))):
             raise UserError(f"{what}: {p!r} is not a non-negative integer" + (" or a range like 0-7" if ranges else
                                                                              f" (expected e.g. {example})"))
         lo = int(m.group(1))
@@ -84,6 +84,11 @@ def _overrides(config: Optional[Path], sets: list[str]) -> dict:
     from multipolar_cli.config import load_yaml, parse_set
 
     return {**(load_yaml(config) if config else {}), **parse_set(sets)}
+
+
+def _warn(text: str) -> None:
+    """One line on stderr, as written (no rich markup, no wrapping)."""
+    err.print(f"warning: {text}", markup=False, highlight=False, soft_wrap=True)
 
 
 def _fmt(x: float | None) -> str:
@@ -216,7 +221,7 @@ def zoo_list(
     problems: list[str] = []
     rows = [summary(m) for m in z.list(env, problems)]
     for p in problems:  # one bad file should not hide the rest of the zoo
-        err.print(f"warning: skipped {p}", markup=False, highlight=False, soft_wrap=True)
+        _warn(f"skipped {p}")
     if as_json:
         print(json.dumps(rows, indent=2))
         return
@@ -426,13 +431,12 @@ def sweep(
     method_list, inst_set, family, cfg, zoo_obj = _targets_setup(methods, "--methods", instances_file, config, sets,
                                                                  timesteps, zoo)
     if pool is not None:
-        ids = parse_names(pool, "--pool")
+        entries = [zoo_obj.load(i) for i in parse_names(pool, "--pool")]
     else:
         problems: list[str] = []
-        ids = [m.id for m in zoo_obj.list(family.name, problems)]
+        entries = zoo_obj.entries(family.name, problems)
         for p in problems:  # a file we cannot read may be of any family: say so, draw from the rest
-            err.print(f"warning: skipped {p}", markup=False, highlight=False, soft_wrap=True)
-    entries = [zoo_obj.load(i) for i in ids]
+            _warn(f"skipped {p}")
     plan = sweep_lib.plan(family, [inst_set.get(t) for t in parse_ints(targets, "--targets")], method_list,
                           parse_ints(seeds, "--seeds"), cfg, entries, zoo_obj, runs, k, source_sets,
                           sampling_seed, str(instances_file), overwrite)
@@ -538,23 +542,19 @@ def report(
         duplicates: list[str] = []
         loaded = rep.load_runs(runs, unreadable, duplicates)
         if duplicates:
-            err.print(f"warning: {len(duplicates)} run(s) found in more than one folder, counted once, "
-                      f"e.g. {duplicates[0]}", markup=False, highlight=False, soft_wrap=True)
+            _warn(f"{len(duplicates)} run(s) found in more than one folder, counted once, e.g. {duplicates[0]}")
         if unreadable:
-            err.print(f"warning: skipped {len(unreadable)} unreadable run folder(s), e.g. {unreadable[0]}",
-                      markup=False, highlight=False, soft_wrap=True)
+            _warn(f"skipped {len(unreadable)} unreadable run folder(s), e.g. {unreadable[0]}")
         for group in rep.mixed_groups(loaded):
-            err.print(f"warning: {group} pools runs with different hyperparameters, budgets or instance files",
-                      markup=False, highlight=False, soft_wrap=True)
+            _warn(f"{group} pools runs with different hyperparameters, budgets or instance files")
         if paired is not None:
             rows = rep.paired(loaded, paired, budgets, resamples, confidence, seed, cis=cis)
         else:
             rows = rep.summarize(loaded, budgets, resamples, confidence, seed, cis=cis)
     empty = [f"{r['env']} {r['method']} at {r['at']:,}" for r in rows if not r.get("n_runs", r.get("n_pairs"))]
     if empty:  # n/a cells: say why, once
-        err.print(f"warning: n/a where no run trained that far or finished an episode by then: {', '.join(empty[:4])}"
-                  + (f" and {len(empty) - 4} more" if len(empty) > 4 else ""), markup=False, highlight=False,
-                  soft_wrap=True)
+        _warn(f"n/a where no run trained that far or finished an episode by then: {', '.join(empty[:4])}"
+              + (f" and {len(empty) - 4} more" if len(empty) > 4 else ""))
     if plot is not None:
         if plot.suffix.lower() not in (".png", ".pdf", ".svg"):
             raise UserError(f"--plot {plot}: use a .png, .pdf or .svg file name")

@@ -220,11 +220,6 @@ def load_source(path: str | Path, expected_id: str | None = None) -> ZooEntry:
     return ZooEntry(meta=meta, actor=actor, path=path)
 
 
-def read_meta(path: str | Path) -> SourceMeta:
-    """Metadata only (for listing); `load_source` does the full check."""
-    return _read(Path(path))[0]
-
-
 def shipped_zoo() -> Path:
     """The zoo shipped with the tool: inside an installed wheel, or the repository's `zoo/`."""
     env = os.environ.get("MULTIPOLAR_ZOO")
@@ -259,21 +254,24 @@ class Zoo:
             raise UserError(f"zoo entry {entry_id!r} not found in {self.root}")
         return load_source(path)
 
-    def list(self, family: str | None = None, problems: list[str] | None = None) -> list[SourceMeta]:
+    def entries(self, family: str | None = None, problems: list[str] | None = None) -> list[ZooEntry]:
         """Every entry (of `family`) after the full check. With `problems` given, an entry that fails
         is skipped and its one-line reason appended there; otherwise the first failure is raised."""
-        metas = []
+        out = []
         for i in self.ids():
             try:
-                meta = self.load(i).meta
+                entry = self.load(i)
             except UserError as e:
                 if problems is None:
                     raise
                 problems.append(str(e))
                 continue
-            if family is None or meta.family == family:
-                metas.append(meta)
-        return metas
+            if family is None or entry.meta.family == family:
+                out.append(entry)
+        return out
+
+    def list(self, family: str | None = None, problems: list[str] | None = None) -> list[SourceMeta]:
+        return [e.meta for e in self.entries(family, problems)]
 
 
 def import_entries(paths: Sequence[str | Path], zoo_dir: str | Path, overwrite: bool = False) -> list[Path]:
