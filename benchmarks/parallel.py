@@ -21,7 +21,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from multipolar_cli.zoo import shipped_zoo
+from multipolar_cli.zoo.store import shipped_zoo
 
 
 def transfer_cmd(jobs: int, seeds: range, timesteps: int, out: Path) -> list[str]:

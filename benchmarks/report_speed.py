@@ -22,8 +22,8 @@ import numpy as np
 
 def write_runs(root: Path, n_runs: int, episodes: int, seed: int = 0) -> None:
     """Run folders as `multipolar transfer` writes them (its own episode writer), with random returns."""
-    from multipolar_cli.callbacks import EpisodeLog
-    from multipolar_cli.training import write_episodes
+    from multipolar_cli.training.callbacks import EpisodeLog
+    from multipolar_cli.training.jobs import write_episodes
 
     rng = np.random.default_rng(seed)
     for i in range(n_runs):
@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resamples", type=int, default=10_000)
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args(argv)
-    from multipolar_cli.report import load_runs, summarize
+    from multipolar_cli.report.stats import load_runs, summarize
 
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)

@@ -25,12 +25,12 @@ import time
 
 import numpy as np
 
-from multipolar_cli.config import resolve
+from multipolar_cli.training.config import resolve
 from multipolar_cli.envs import get_family
-from multipolar_cli.runner import set_threads
-from multipolar_cli.sources import SourceActor, SourceBank
-from multipolar_cli.target import Target
-from multipolar_cli.training import build_model, make_venv
+from multipolar_cli.training.runner import set_threads
+from multipolar_cli.zoo.sources import SourceActor, SourceBank
+from multipolar_cli.deploy.target import Target
+from multipolar_cli.training.jobs import build_model, make_venv
 
 STEPS = {"cartpole": 20_480, "acrobot": 16_384, "hopper": 16_384, "ant": 16_384, "pendulum-swingup": 32_768,
          "lunarlander": 2_000}
@@ -90,7 +90,7 @@ def sb3_as_shipped(cfg, venv):
     """SB3's PPO/SAC with MlpPolicy and nothing of ours: the preset's hyperparameters, SB3's defaults."""
     from stable_baselines3 import PPO, SAC
 
-    from multipolar_cli.config import ACTIVATIONS
+    from multipolar_cli.training.config import ACTIVATIONS
 
     algo = PPO if cfg.algorithm == "ppo" else SAC
     return algo("MlpPolicy", venv, seed=0, device="cpu", verbose=0, **cfg.sb3_kwargs(),

@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 
 from multipolar_cli.envs import get_family
-from multipolar_cli.evaluate import compare
-from multipolar_cli.instances import read
-from multipolar_cli.sources import SourceActor
-from multipolar_cli.training import env_spaces
-from multipolar_cli.zoo import Zoo, save_source, shipped_zoo
+from multipolar_cli.deploy.evaluate import compare
+from multipolar_cli.envs.instances import read
+from multipolar_cli.zoo.sources import SourceActor
+from multipolar_cli.training.jobs import env_spaces
+from multipolar_cli.zoo.store import Zoo, save_source, shipped_zoo
 
 gains = np.array([0.05, 0.1, 1.0, 0.5], dtype=np.float32)  # x, x_dot, theta, theta_dot
 controller = SourceActor(weights=[np.stack([-gains, gains])], biases=[np.zeros(2, np.float32)],

@@ -10,12 +10,12 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from multipolar_cli.callbacks import EpisodeLog
+from multipolar_cli.training.callbacks import EpisodeLog
 from multipolar_cli.envs import get_family
-from multipolar_cli.instances import read
-from multipolar_cli.policies import MultipolarPolicy
-from multipolar_cli.sources import SourceActions, SourceBank
-from multipolar_cli.zoo import Zoo, shipped_zoo
+from multipolar_cli.envs.instances import read
+from multipolar_cli.training.policies import MultipolarPolicy
+from multipolar_cli.zoo.sources import SourceActions, SourceBank
+from multipolar_cli.zoo.store import Zoo, shipped_zoo
 
 family = get_family("cartpole")
 target = read(shipped_zoo() / "instances" / "cartpole.json").get(8)

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from multipolar_cli.runner import set_threads
+from multipolar_cli.training.runner import set_threads
 
 set_threads(1)  # as every run of the tool: one torch and one BLAS thread (also for CLI subprocesses)
 

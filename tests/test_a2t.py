@@ -9,12 +9,12 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from multipolar_cli.config import resolve
+from multipolar_cli.training.config import resolve
 from multipolar_cli.envs import get_family
-from multipolar_cli.heads import PRE_TANH_LIMIT, A2THead
-from multipolar_cli.policies import MultipolarPolicy
-from multipolar_cli.sources import SourceActions, SourceBank
-from multipolar_cli.training import build_model, make_venv, transfer_head
+from multipolar_cli.training.heads import PRE_TANH_LIMIT, A2THead
+from multipolar_cli.training.policies import MultipolarPolicy
+from multipolar_cli.zoo.sources import SourceActions, SourceBank
+from multipolar_cli.training.jobs import build_model, make_venv, transfer_head
 from tests.test_sources_zoo import random_actor
 
 

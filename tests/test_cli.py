@@ -32,7 +32,7 @@ def test_sample_envs_same_seed_same_file(tmp_path):
 
 
 def test_transfer_help_names_every_method():
-    from multipolar_cli.heads import ALL_METHODS
+    from multipolar_cli.training.heads import ALL_METHODS
 
     text = " ".join(run_cli("transfer", "--help", check=True).stdout.split())
     method_help = re.search(r"--method,--methods\s+<str>(.*?)--sources", text).group(1)  # the option's help

@@ -6,17 +6,17 @@ import numpy as np
 import pytest
 import torch as th
 
-from multipolar_cli.config import resolve
+from multipolar_cli.training.config import resolve
 from multipolar_cli.envs import get_family
-from multipolar_cli.heads import PRE_TANH_LIMIT, MultipolarHead
-from multipolar_cli.sources import SourceBank
-from multipolar_cli.training import (
+from multipolar_cli.training.heads import PRE_TANH_LIMIT, MultipolarHead
+from multipolar_cli.zoo.sources import SourceBank
+from multipolar_cli.training.jobs import (
     build_model,
     deterministic_actor,
     find_vecnormalize,
     make_venv,
 )
-from multipolar_cli.zoo import load_source, save_source
+from multipolar_cli.zoo.store import load_source, save_source
 from tests.test_sources_zoo import meta_for, random_actor, trained
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch as th
 
-from multipolar_cli.heads import MultipolarHead
+from multipolar_cli.training.heads import MultipolarHead
 
 
 def make_head(k, d, h, **opts):

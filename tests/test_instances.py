@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from multipolar_cli import instances
+from multipolar_cli.envs import instances
 from multipolar_cli.errors import UserError
 
 

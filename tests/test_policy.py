@@ -9,8 +9,8 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
-from multipolar_cli.policies import MultipolarPolicy
-from multipolar_cli.sources import SourceActions, SourceBank
+from multipolar_cli.training.policies import MultipolarPolicy
+from multipolar_cli.zoo.sources import SourceActions, SourceBank
 from tests.test_sources_zoo import random_actor
 
 
@@ -112,8 +112,8 @@ def test_critic_does_not_see_source_actions(rng):
 ])
 def test_foreach_adam_trains_bitwise_like_sb3_default(rng, monkeypatch, family_name, overrides):
     # our optimizer setting is a speed-up only: same seed, same weights as with SB3's default Adam
-    from multipolar_cli import training
-    from multipolar_cli.config import resolve
+    from multipolar_cli.training import jobs as training
+    from multipolar_cli.training.config import resolve
     from multipolar_cli.envs import get_family
 
     family = get_family(family_name)
@@ -142,7 +142,7 @@ def test_foreach_adam_trains_bitwise_like_sb3_default(rng, monkeypatch, family_n
 
 
 def test_ppo_budgets_round_up_to_whole_rollouts_and_the_progress_says_so():
-    from multipolar_cli.training import steps_trained
+    from multipolar_cli.training.jobs import steps_trained
 
     assert steps_trained({"algorithm": "ppo", "timesteps": 1000, "n_steps": 256, "n_envs": 16}) == 4096
     assert steps_trained({"algorithm": "ppo", "timesteps": 8192, "n_steps": 256, "n_envs": 16}) == 8192
@@ -150,11 +150,11 @@ def test_ppo_budgets_round_up_to_whole_rollouts_and_the_progress_says_so():
 
 
 def test_an_interrupted_run_leaves_nothing_behind(tmp_path):
-    from multipolar_cli import training
-    from multipolar_cli.config import resolve
+    from multipolar_cli.training import jobs as training
+    from multipolar_cli.training.config import resolve
     from multipolar_cli.envs import get_family
-    from multipolar_cli.instances import read
-    from multipolar_cli.zoo import Zoo, shipped_zoo
+    from multipolar_cli.envs.instances import read
+    from multipolar_cli.zoo.store import Zoo, shipped_zoo
 
     family = get_family("cartpole")
     target = read(shipped_zoo() / "instances" / "cartpole.json").get(8)

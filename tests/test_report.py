@@ -10,7 +10,7 @@ import pytest
 from scipy import stats
 
 from multipolar_cli.errors import UserError
-from multipolar_cli.report import (Run, bootstrap_ci, load_runs, paired, run_score, summarize, to_csv, to_json,
+from multipolar_cli.report.stats import (Run, bootstrap_ci, load_runs, paired, run_score, summarize, to_csv, to_json,
                                    to_markdown)
 
 
@@ -95,8 +95,8 @@ def test_summarize_groups_by_env_method_k(rng):
 
 
 def _write_run(root, name, rows, method="multipolar", k=4):
-    from multipolar_cli.callbacks import EpisodeLog
-    from multipolar_cli.training import write_episodes
+    from multipolar_cli.training.callbacks import EpisodeLog
+    from multipolar_cli.training.jobs import write_episodes
 
     d = root / name
     d.mkdir(parents=True)
@@ -140,7 +140,7 @@ def test_load_runs_errors(tmp_path):
 
 
 def test_learning_curves_bin_means_and_standard_errors():
-    from multipolar_cli.plots import binned_returns, learning_curves
+    from multipolar_cli.report.figures import binned_returns, learning_curves
 
     a = Run("a", "cartpole", "mlp", 0, 1, 1, np.array([10.0, 20.0, 60.0]), np.array([1.0, 3.0, 10.0]))
     b = Run("b", "cartpole", "mlp", 0, 2, 1, np.array([30.0, 90.0]), np.array([5.0, 20.0]))
@@ -156,16 +156,16 @@ def test_learning_curves_bin_means_and_standard_errors():
 
 
 def test_plot_is_written(tmp_path, rng):
-    from multipolar_cli.plots import plot_learning_curves
+    from multipolar_cli.report.figures import plot_learning_curves
 
     out = plot_learning_curves(synthetic_runs(rng, n=3), tmp_path / "curves.png")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_budgets_beyond_a_run_are_not_scored_and_mixed_configs_are_flagged(tmp_path):
-    from multipolar_cli.callbacks import EpisodeLog
-    from multipolar_cli.report import mixed_groups
-    from multipolar_cli.training import write_episodes
+    from multipolar_cli.training.callbacks import EpisodeLog
+    from multipolar_cli.report.stats import mixed_groups
+    from multipolar_cli.training.jobs import write_episodes
 
     for name, steps in (("short", 50_000), ("long", 100_000)):
         d = tmp_path / name
@@ -185,7 +185,7 @@ def test_budgets_beyond_a_run_are_not_scored_and_mixed_configs_are_flagged(tmp_p
 
 
 def test_cis_side_by_side_match_one_at_a_time(rng):
-    from multipolar_cli.report import bootstrap_cis
+    from multipolar_cli.report.stats import bootstrap_cis
 
     samples = [rng.normal(50, 10, size=n).tolist() for n in (30, 7, 1, 200)] + [[4.0, 4.0]]
     one_by_one = [bootstrap_ci(s, 2_000, 0.9, 7) for s in samples]
@@ -194,8 +194,8 @@ def test_cis_side_by_side_match_one_at_a_time(rng):
 
 
 def test_the_ci_worker_process_computes_the_same_cis(rng, monkeypatch):
-    from multipolar_cli import report
-    from multipolar_cli.ci_worker import CIWorker
+    from multipolar_cli.report import stats as report
+    from multipolar_cli.report.ci_worker import CIWorker
 
     samples = [rng.normal(50, 10, size=n).tolist() for n in (40, 3, 1)]
     expected = report.bootstrap_cis(samples, 1_000, 0.95, 2)
@@ -231,8 +231,8 @@ def test_report_process_imports_neither_scipy_nor_torch(tmp_path):
 def test_default_budgets_cover_every_budget_of_an_env_and_old_runs(tmp_path):
     """Methods of one env trained for different budgets are each scored at half and all of theirs;
     a run folder from before episodes.safetensors recorded its budget takes it from config.json."""
-    from multipolar_cli.callbacks import EpisodeLog
-    from multipolar_cli.training import write_episodes
+    from multipolar_cli.training.callbacks import EpisodeLog
+    from multipolar_cli.training.jobs import write_episodes
 
     for name, method, steps in (("a", "mlp", 30_000), ("b", "multipolar", 100_000), ("old", "rpl", 60_000)):
         d = tmp_path / name

@@ -11,12 +11,12 @@ import pytest
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from multipolar_cli.config import resolve
+from multipolar_cli.training.config import resolve
 from multipolar_cli.envs import get_family
 from multipolar_cli.errors import UserError
-from multipolar_cli.sources import SourceActions, SourceActor, SourceBank
-from multipolar_cli.training import build_model, deterministic_actor, find_vecnormalize, make_venv
-from multipolar_cli.zoo import Zoo, content_hash, load_source, save_source
+from multipolar_cli.zoo.sources import SourceActions, SourceActor, SourceBank
+from multipolar_cli.training.jobs import build_model, deterministic_actor, find_vecnormalize, make_venv
+from multipolar_cli.zoo.store import Zoo, content_hash, load_source, save_source
 
 
 def random_actor(rng, obs_dim=4, d=2, hidden=(8, 8), output="argmax", norm=True, act="tanh"):
@@ -91,7 +91,7 @@ def test_training_leaves_no_log_folder_behind(tmp_path, monkeypatch):
 
 
 def meta_for(family, params, cfg, entry_id="t-src", **kw):
-    from multipolar_cli.training import env_spaces
+    from multipolar_cli.training.jobs import env_spaces
 
     obs_spec, act_spec = env_spaces(family, params)
     return {"id": entry_id, "family": family.name, "env_id": family.env_id,
@@ -172,7 +172,7 @@ def rewrite(path, mutate_meta=None, mutate_tensors=None, keep_hash=True):
     if mutate_tensors:
         mutate_tensors(tensors)
     if not keep_hash:
-        from multipolar_cli.zoo import SourceMeta
+        from multipolar_cli.zoo.store import SourceMeta
 
         meta["content_hash"] = content_hash(tensors, SourceMeta.model_validate(meta))
     save_file(tensors, str(path), metadata={"multipolar": json.dumps(meta)})
@@ -241,7 +241,7 @@ def test_source_actions_are_computed_once_per_env_step_not_per_epoch(rng):
             CountingBank.rows += np.asarray(obs).reshape(-1, 4).shape[0]
             return super().__call__(obs)
 
-    from multipolar_cli.callbacks import EpisodeLog
+    from multipolar_cli.training.callbacks import EpisodeLog
 
     bank = CountingBank([random_actor(rng) for _ in range(4)])
     venv = make_vec_env(lambda: family.make(params), n_envs=4, seed=0, vec_env_cls=DummyVecEnv)
@@ -302,7 +302,7 @@ def test_inconsistent_source_arrays_are_refused(tmp_path, rng, mutate, fragment)
 def test_policy_refuses_sources_of_another_action_size(rng):
     from stable_baselines3 import PPO
 
-    from multipolar_cli.policies import MultipolarPolicy
+    from multipolar_cli.training.policies import MultipolarPolicy
 
     bank = SourceBank([random_actor(rng, d=3) for _ in range(2)])  # 3 actions for CartPole's 2
     venv = SourceActions(make_vec_env("CartPole-v1", n_envs=1, seed=0, vec_env_cls=DummyVecEnv), bank)
@@ -312,8 +312,8 @@ def test_policy_refuses_sources_of_another_action_size(rng):
 
 def test_every_shipped_zoo_entry_passes_the_full_check():
     """The shipped zoo: each file loads (hash, metadata, architecture) and has its instance file."""
-    from multipolar_cli.instances import read
-    from multipolar_cli.zoo import shipped_zoo
+    from multipolar_cli.envs.instances import read
+    from multipolar_cli.zoo.store import shipped_zoo
 
     zoo = Zoo(shipped_zoo())
     ids = zoo.ids()

@@ -7,14 +7,14 @@ import json
 import numpy as np
 import pytest
 
-from multipolar_cli import training
-from multipolar_cli.config import resolve
+from multipolar_cli.training import jobs as training
+from multipolar_cli.training.config import resolve
 from multipolar_cli.envs import get_family
 from multipolar_cli.errors import UserError
-from multipolar_cli.instances import Instance
-from multipolar_cli.sources import SourceBank
-from multipolar_cli.target import load_target
-from multipolar_cli.zoo import Zoo, save_source
+from multipolar_cli.envs.instances import Instance
+from multipolar_cli.zoo.sources import SourceBank
+from multipolar_cli.deploy.target import load_target
+from multipolar_cli.zoo.store import Zoo, save_source
 from tests.conftest import run_cli
 from tests.test_sources_zoo import meta_for, random_actor
 

@@ -19,7 +19,7 @@ from collections.abc import Sequence
 
 # the child takes the parent's sys.path, so it imports the same multipolar_cli, numpy and scipy
 _CHILD = ("import json, sys; sys.path[:] = json.loads(sys.argv[1]); "
-          "from multipolar_cli.ci_worker import serve; serve()")
+          "from multipolar_cli.report.ci_worker import serve; serve()")
 # The bootstrap calls no BLAS, but numpy's and scipy's OpenBLAS each start a thread per core when
 # imported: ~0.25 s of CPU here, which the report process needs on a 2-core machine.
 ONE_BLAS_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -48,7 +48,7 @@ class CIWorker:
             cis = _ask(proc, samples, n_resamples, confidence, seed)
             if cis is not None:
                 return cis
-        from multipolar_cli.report import bootstrap_cis
+        from multipolar_cli.report.stats import bootstrap_cis
 
         return bootstrap_cis(samples, n_resamples, confidence, seed)
 
@@ -85,7 +85,7 @@ def serve() -> None:
     import numpy as np
     import scipy.stats  # noqa: F401  (the point of this process: imported while the parent reads)
 
-    from multipolar_cli.report import bootstrap_cis
+    from multipolar_cli.report.stats import bootstrap_cis
 
     stdin = sys.stdin.buffer
     line = stdin.readline()

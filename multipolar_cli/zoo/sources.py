@@ -187,7 +187,7 @@ def __getattr__(name: str):
     # SourceActions needs stable-baselines3 (and so torch): imported only when asked for, so that
     # reading the zoo (`multipolar zoo list`, `report`) stays fast
     if name == "SourceActions":
-        from multipolar_cli.wrappers import SourceActions
+        from multipolar_cli.training.wrappers import SourceActions
 
         return SourceActions
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -3,7 +3,7 @@
 The env must be wrapped in `SourceActions`, so observations are {"obs": s_t, "sources": A_t}:
 
     from stable_baselines3 import PPO
-    from multipolar_cli.policies import MultipolarPolicy
+    from multipolar_cli.training.policies import MultipolarPolicy
     model = PPO(MultipolarPolicy, SourceActions(venv, bank), policy_kwargs=dict(net_arch=[64, 64]))
 
 SB3's own forward / evaluate_actions / predict code runs unchanged. The features extractor gives
@@ -26,7 +26,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, create_
 from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN, Actor, SACPolicy
 from torch import nn
 
-from multipolar_cli.heads import METHODS, policy_branches
+from multipolar_cli.training.heads import METHODS, policy_branches
 
 Features = tuple[th.Tensor, th.Tensor]  # (s_t flattened, A_t of shape (N, K, D))
 

@@ -55,7 +55,7 @@ def bootstrap_ci(values: Sequence[float], n_resamples: int = 10_000, confidence:
 
 
 # Many CIs at once: a list of samples -> one (mean, lo, hi) each; `summarize` accepts any such function
-# (e.g. `multipolar_cli.ci_worker.CIWorker`, the same computation in another process).
+# (e.g. `multipolar_cli.report.ci_worker.CIWorker`, the same computation in another process).
 CIFunction = Callable[[Sequence[Sequence[float]], int, float, int], list[tuple[float, float, float]]]
 
 
@@ -147,7 +147,7 @@ def _budget_from_config(episodes_path: str) -> int | None:
 
 
 def _read_text(run_dir: Path) -> Run:
-    from multipolar_cli.training import config_digest
+    from multipolar_cli.training.jobs import config_digest
 
     cfg = json.loads((run_dir / "config.json").read_text())
     t, r = read_episodes(run_dir / "episodes.csv")

@@ -1,6 +1,6 @@
 """A trained target, loaded from its run folder and ready to act on raw observations.
 
-    from multipolar_cli.target import load_target
+    from multipolar_cli.deploy.target import load_target
     target = load_target("runs/cartpole-multipolar-k4-i8-s1-1234abcd")
     action = target.act(obs)              # deterministic; obs as the env returns it
 
@@ -22,12 +22,12 @@ from safetensors import safe_open
 from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 from stable_baselines3.sac.policies import SACPolicy
 
-from multipolar_cli.config import ACTIVATIONS, resolve
+from multipolar_cli.training.config import ACTIVATIONS, resolve
 from multipolar_cli.envs import EnvFamily, get_family
 from multipolar_cli.errors import UserError
-from multipolar_cli.policies import MultipolarPolicy, MultipolarSACPolicy
-from multipolar_cli.sources import SourceActions, SourceBank, normalize_obs
-from multipolar_cli.zoo import Zoo
+from multipolar_cli.training.policies import MultipolarPolicy, MultipolarSACPolicy
+from multipolar_cli.zoo.sources import SourceActions, SourceBank, normalize_obs
+from multipolar_cli.zoo.store import Zoo
 
 
 @dataclass

@@ -72,7 +72,7 @@ def _worker_init(q: Any, threads: int) -> None:
 
 
 def _worker_run(index: int, job: Any) -> dict[str, Any]:
-    from multipolar_cli.training import execute
+    from multipolar_cli.training.jobs import execute
 
     def report(steps: int, mean_return: float | None) -> None:
         _QUEUE.put((index, steps, mean_return))
@@ -105,7 +105,7 @@ def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: C
             progress.update(tasks[i], completed=min(steps, jobs[i].total_steps), mean_return=mean_return)
 
         if workers == 1 or len(jobs) == 1:
-            from multipolar_cli.training import execute
+            from multipolar_cli.training.jobs import execute
 
             set_threads(threads)
             for i, job in enumerate(jobs):

@@ -6,7 +6,7 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
-from multipolar_cli.sources import SourceBank
+from multipolar_cli.zoo.sources import SourceBank
 
 
 class SourceActions(VecEnvWrapper):

@@ -7,7 +7,7 @@ from collections.abc import Callable, Mapping
 import numpy as np
 
 from multipolar_cli.envs import EnvFamily
-from multipolar_cli.sources import SourceActor, SourceBank
+from multipolar_cli.zoo.sources import SourceActor, SourceBank
 
 
 def episode_returns(family: EnvFamily, params: Mapping[str, float], act: Callable[[np.ndarray], np.ndarray],

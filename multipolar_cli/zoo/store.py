@@ -27,7 +27,7 @@ from safetensors.numpy import save_file
 from multipolar_cli import __version__
 from multipolar_cli.errors import UserError
 from multipolar_cli.fileio import atomic_write
-from multipolar_cli.sources import SourceActor
+from multipolar_cli.zoo.sources import SourceActor
 from multipolar_cli.validation import one_line
 
 FORMAT = "multipolar.source"
@@ -228,7 +228,7 @@ def shipped_zoo() -> Path:
     packaged = resources.files("multipolar_cli") / "_zoo"
     if packaged.is_dir():
         return Path(str(packaged))
-    return Path(__file__).resolve().parent.parent / "zoo"
+    return Path(__file__).resolve().parents[2] / "zoo"
 
 
 class Zoo:

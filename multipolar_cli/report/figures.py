@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from multipolar_cli.fileio import atomic_write
-from multipolar_cli.report import Run, _method_key, label
+from multipolar_cli.report.stats import Run, _method_key, label
 
 
 def binned_returns(run: Run, edges: np.ndarray) -> np.ndarray:

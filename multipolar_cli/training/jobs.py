@@ -27,16 +27,16 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 from torch import nn
 
 from multipolar_cli import __version__
-from multipolar_cli.callbacks import EpisodeLog, Progress, ProgressFn, Snapshots
-from multipolar_cli.config import ACTIVATIONS, TrainConfig, resolve
+from multipolar_cli.training.callbacks import EpisodeLog, Progress, ProgressFn, Snapshots
+from multipolar_cli.training.config import ACTIVATIONS, TrainConfig, resolve
 from multipolar_cli.envs import EnvFamily, get_family
 from multipolar_cli.errors import UserError
 from multipolar_cli.fileio import atomic_write, atomic_write_json, atomic_write_text
-from multipolar_cli.heads import theta_agg
-from multipolar_cli.instances import Instance, same_dynamics
-from multipolar_cli.policies import MultipolarPolicy, MultipolarSACPolicy
-from multipolar_cli.sources import SourceActions, SourceActor, SourceBank
-from multipolar_cli.zoo import SpaceSpec, Zoo, ZooEntry, save_source
+from multipolar_cli.training.heads import theta_agg
+from multipolar_cli.envs.instances import Instance, same_dynamics
+from multipolar_cli.training.policies import MultipolarPolicy, MultipolarSACPolicy
+from multipolar_cli.zoo.sources import SourceActions, SourceActor, SourceBank
+from multipolar_cli.zoo.store import SpaceSpec, Zoo, ZooEntry, save_source
 
 # ----------------------------------------------------------------------------------------------
 # environments and models

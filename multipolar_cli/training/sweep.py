@@ -14,12 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
-from multipolar_cli.config import TrainConfig
+from multipolar_cli.training.config import TrainConfig
 from multipolar_cli.envs import EnvFamily
 from multipolar_cli.errors import UserError
-from multipolar_cli.instances import Instance, same_dynamics
-from multipolar_cli.training import TransferJob, check_sources, make_transfer_job
-from multipolar_cli.zoo import Zoo, ZooEntry
+from multipolar_cli.envs.instances import Instance, same_dynamics
+from multipolar_cli.training.jobs import TransferJob, check_sources, make_transfer_job
+from multipolar_cli.zoo.store import Zoo, ZooEntry
 
 
 def eligible_pool(family: EnvFamily, target: Instance, pool: Sequence[ZooEntry]) -> list[ZooEntry]:

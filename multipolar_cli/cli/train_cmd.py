@@ -1,0 +1,224 @@
+"""`multipolar train-source`, `transfer` and `sweep`: everything that trains."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.table import Table
+
+from multipolar_cli.cli.common import (
+    ConfigOpt,
+    JobsOpt,
+    OverwriteRunsOpt,
+    SetOpt,
+    ThreadsOpt,
+    ZooOpt,
+    _finish,
+    _fmt,
+    _overrides,
+    _warn,
+    app,
+    err,
+    out,
+    parse_ints,
+    parse_names,
+)
+
+
+@app.command("train-source")
+def train_source(
+    instances_file: Annotated[Path, typer.Option("--instances", help="Instances JSON (from sample-envs).")],
+    ids: Annotated[str, typer.Option("--ids", help="Instance ids: 0,1,2 or 0-7.")],
+    seeds: Annotated[str, typer.Option("--seeds", "--seed", help="Training seeds: 1,2.")] = "1",
+    timesteps: Annotated[Optional[int], typer.Option("--timesteps", help="Budget (default: the paper's).")] = None,
+    zoo: ZooOpt = None,
+    jobs: JobsOpt = 1,
+    sets: SetOpt = [],
+    config: ConfigOpt = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace existing zoo entries.")] = False,
+    threads: ThreadsOpt = 1,
+) -> None:
+    """Train one source per (instance, seed) with the paper's preset and save each into the zoo.
+
+    Example: multipolar train-source --instances cartpole.json --ids 0-7 --seeds 1 --zoo zoo -j 2
+    """
+    from multipolar_cli.envs import get_family, instances
+    from multipolar_cli.errors import UserError
+    from multipolar_cli.fileio import check_output_dir
+    from multipolar_cli.training.config import resolve
+    from multipolar_cli.training.jobs import SourceJob, source_id
+    from multipolar_cli.training.runner import run_jobs
+    from multipolar_cli.zoo.store import Zoo
+
+    inst_set = instances.read(instances_file)
+    family = get_family(inst_set.family)
+    cfg = resolve(family, _overrides(config, sets), timesteps)
+    zoo_obj = Zoo(zoo)
+    check_output_dir(zoo_obj.root, "--zoo")
+    plan = []
+    for i in parse_ints(ids, "--ids"):
+        inst = inst_set.get(i)
+        for s in parse_ints(seeds, "--seeds"):
+            entry = source_id(family.name, i, s)
+            if zoo_obj.path(entry).exists() and not overwrite:
+                raise UserError(f"zoo entry {entry} already exists in {zoo_obj.root} (pass --overwrite to replace it)")
+            plan.append(SourceJob(family=family.name, instance=inst.model_dump(), seed=s,
+                                  config=cfg.model_dump(mode="json"), zoo=str(zoo_obj.root), entry_id=entry,
+                                  overwrite=overwrite, instances_file=instances_file.name))
+    outcomes = run_jobs(plan, workers=jobs, threads=threads, console=err)
+    t = Table(title=f"sources trained into {zoo_obj.root}")
+    for c in ("id", "final return (last 100 episodes)"):
+        t.add_column(c)
+    for o in outcomes:
+        if o.ok:
+            t.add_row(o.result["id"], _fmt(o.result["final_return"]))
+    out.print(t)
+    _finish(outcomes)
+
+
+
+def _targets_setup(methods: str, flag: str, instances_file: Path, config: Optional[Path], sets: list[str],
+                   timesteps: Optional[int], zoo: Optional[Path]):
+    """What `transfer` and `sweep` both check first: methods, instances, hyperparameters, zoo."""
+    from multipolar_cli.envs import get_family, instances
+    from multipolar_cli.errors import UserError
+    from multipolar_cli.training.config import resolve
+    from multipolar_cli.training.heads import ALL_METHODS
+    from multipolar_cli.zoo.store import Zoo
+
+    method_list = list(dict.fromkeys(parse_names(methods, flag)))
+    for m in method_list:
+        if m not in ALL_METHODS:
+            raise UserError(f"unknown method {m!r} (known: {', '.join(ALL_METHODS)})")
+    inst_set = instances.read(instances_file)
+    family = get_family(inst_set.family)
+    cfg = resolve(family, _overrides(config, sets), timesteps)
+    return method_list, inst_set, family, cfg, Zoo(zoo)
+
+
+@app.command("transfer")
+def transfer(
+    instances_file: Annotated[Path, typer.Option("--instances", help="Instances JSON holding the target.")],
+    target: Annotated[str, typer.Option("--target", "--targets", help="Target instance id(s): 8 or 8,9 or 8-15.")],
+    method: Annotated[str, typer.Option("--method", "--methods", help="mlp, rpl, multipolar, multipolar-fixed-agg, "
+                                        "multipolar-no-aux-state, a2t (comma list: each runs). "
+                                        "mlp ignores --sources; rpl uses the first one.")] = "multipolar",
+    sources: Annotated[Optional[str], typer.Option("--sources", help="Zoo ids: a,b,c,d (not for mlp).")] = None,
+    timesteps: Annotated[Optional[int], typer.Option("--timesteps", help="Budget (default: the paper's).")] = None,
+    seed: Annotated[str, typer.Option("--seed", "--seeds", help="Seed(s): 1 or 1,2,3.")] = "1",
+    runs: Annotated[Path, typer.Option("--runs", help="Folder for run folders.")] = Path("runs"),
+    zoo: ZooOpt = None,
+    jobs: JobsOpt = 1,
+    sets: SetOpt = [],
+    config: ConfigOpt = None,
+    allow_own_source: Annotated[bool, typer.Option("--allow-own-source",
+                                                   help="Allow a source trained on the target's instance.")] = False,
+    overwrite: OverwriteRunsOpt = False,
+    threads: ThreadsOpt = 1,
+) -> None:
+    """Train target agents: every combination of targets x methods x seeds.
+
+    Example: multipolar transfer --instances cartpole.json --target 8 --sources a,b,c,d \\
+    --method multipolar --timesteps 50000 --seed 1,2 --runs runs -j 2
+    """
+    from multipolar_cli.errors import UserError
+    from multipolar_cli.fileio import check_output_dir
+    from multipolar_cli.training.jobs import check_sources, make_transfer_job
+    from multipolar_cli.training.runner import run_jobs
+
+    methods, inst_set, family, cfg, zoo_obj = _targets_setup(method, "--method", instances_file, config, sets,
+                                                             timesteps, zoo)
+    source_ids = parse_names(sources, "--sources") if sources is not None else []
+    if any(m != "mlp" for m in methods) and not source_ids:
+        raise UserError("--sources is required for transfer methods (e.g. --sources a,b,c,d)")
+    entries = [zoo_obj.load(s) for s in source_ids]
+    targets = [inst_set.get(t) for t in parse_ints(target, "--target")]
+    seeds = parse_ints(seed, "--seed")
+    plan = []
+    for t in targets:
+        for m in methods:
+            check_sources(family, t, entries, m, allow_own=allow_own_source)
+            for s in seeds:
+                plan.append(make_transfer_job(family, t, m, s, cfg, entries, zoo_obj, runs, str(instances_file),
+                                              overwrite))
+    check_output_dir(runs, "--runs")
+    outcomes = run_jobs(plan, workers=jobs, threads=threads, console=err)
+    _print_runs(outcomes, cfg.timesteps)
+    _finish(outcomes)
+
+
+@app.command("sweep")
+def sweep(
+    instances_file: Annotated[Path, typer.Option("--instances", help="Instances JSON holding the targets.")],
+    targets: Annotated[str, typer.Option("--targets", "--target", help="Target instance ids: 8-15.")],
+    methods: Annotated[str, typer.Option("--methods", "--method", help="Comma list, e.g. mlp,rpl,a2t,multipolar.")]
+    = "mlp,rpl,a2t,multipolar",
+    k: Annotated[int, typer.Option("--k", help="Sources per set (K).")] = 4,
+    source_sets: Annotated[int, typer.Option("--source-sets", help="Random source sets per target.")] = 3,
+    seeds: Annotated[str, typer.Option("--seeds", "--seed", help="Training seeds: 1,2,3.")] = "1,2,3",
+    timesteps: Annotated[Optional[int], typer.Option("--timesteps", help="Budget (default: the paper's).")] = None,
+    runs: Annotated[Path, typer.Option("--runs", help="Folder for run folders.")] = Path("runs"),
+    zoo: ZooOpt = None,
+    pool: Annotated[Optional[str], typer.Option("--pool", help="Draw sources only from these zoo ids.")] = None,
+    sampling_seed: Annotated[int, typer.Option("--sampling-seed", min=0, max=2**32 - 1,
+                                               help="Seed of the source-set draws.")] = 0,
+    jobs: JobsOpt = 1,
+    sets: SetOpt = [],
+    config: ConfigOpt = None,
+    overwrite: OverwriteRunsOpt = False,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the plan, run nothing.")] = False,
+    threads: ThreadsOpt = 1,
+) -> None:
+    """The paper's protocol: per target, random K-source sets from the zoo x methods x seeds.
+
+    Finished runs are kept, so an interrupted sweep resumes where it stopped.
+
+    Example: multipolar sweep --instances zoo/instances/cartpole.json --targets 8-15 \\
+    --methods mlp,rpl,a2t,multipolar --k 4 --source-sets 3 --seeds 1,2,3 --timesteps 100000 -j 2
+    """
+    from multipolar_cli.errors import UserError
+    from multipolar_cli.fileio import check_output_dir
+    from multipolar_cli.training import sweep as sweep_lib
+    from multipolar_cli.training.runner import run_jobs
+
+    if k < 1 or source_sets < 1:
+        raise UserError("--k and --source-sets must be at least 1")
+    method_list, inst_set, family, cfg, zoo_obj = _targets_setup(methods, "--methods", instances_file, config, sets,
+                                                                 timesteps, zoo)
+    if pool is not None:
+        entries = [zoo_obj.load(i) for i in parse_names(pool, "--pool")]
+    else:
+        problems: list[str] = []
+        entries = zoo_obj.entries(family.name, problems)
+        for p in problems:  # a file we cannot read may be of any family: say so, draw from the rest
+            _warn(f"skipped {p}")
+    plan = sweep_lib.plan(family, [inst_set.get(t) for t in parse_ints(targets, "--targets")], method_list,
+                          parse_ints(seeds, "--seeds"), cfg, entries, zoo_obj, runs, k, source_sets,
+                          sampling_seed, str(instances_file), overwrite)
+    if dry_run:
+        for job in plan:
+            print(f"{job.name}\t{','.join(job.sources) or '-'}")
+        return
+    check_output_dir(runs, "--runs")
+    outcomes = run_jobs(plan, workers=jobs, threads=threads, console=err)
+    _print_runs(outcomes, cfg.timesteps)
+    _finish(outcomes)
+
+
+def _print_runs(outcomes, budget: int) -> None:
+    from multipolar_cli.report.stats import read_episodes, run_score
+
+    done = [o.result for o in outcomes if o.ok]
+    if not done:
+        return
+    t = Table(title=f"runs (in {Path(done[0]['path']).parent})")
+    t.add_column("run", no_wrap=True)  # the name is the folder to pass to `evaluate`: never cut
+    for c in (f"mean return, first {budget:,} steps", "last 100 episodes"):
+        t.add_column(c, justify="right")
+    for r in done:
+        steps, returns = read_episodes(Path(r["path"]) / "episodes.csv")
+        t.add_row(r["name"], _fmt(run_score(steps, returns, budget)), _fmt(r["final_return"]))
+    out.print(t)
+

@@ -1,0 +1,142 @@
+"""`multipolar zoo ...`: inspect, import and evaluate source policies."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.table import Table
+
+from multipolar_cli.cli.common import (
+    ZooOpt,
+    _fmt,
+    _warn,
+    err,
+    out,
+    parse_names,
+    zoo_app,
+)
+
+
+@zoo_app.command("list")
+def zoo_list(
+    env: Annotated[Optional[str], typer.Option("--env", help="Only this environment family.")] = None,
+    zoo: ZooOpt = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print a JSON list.")] = False,
+) -> None:
+    """List the zoo's source policies.
+
+    Example: multipolar zoo list --env cartpole --json
+    """
+    from multipolar_cli.envs import get_family
+    from multipolar_cli.errors import UserError
+    from multipolar_cli.zoo.store import Zoo, summary
+
+    if env is not None:
+        get_family(env)
+    z = Zoo(zoo)
+    if zoo is not None and not z.root.is_dir():
+        raise UserError(f"zoo folder {z.root} does not exist")
+    problems: list[str] = []
+    rows = [summary(m) for m in z.list(env, problems)]
+    for p in problems:  # one bad file should not hide the rest of the zoo
+        _warn(f"skipped {p}")
+    if as_json:
+        print(json.dumps(rows, indent=2))
+        return
+    t = Table(title=f"zoo {z.root} ({len(rows)} sources)")
+    # the id is <env>-i<instance>-s<seed>; --json has every field
+    for c in ("id", "algo", "timesteps", "final return"):
+        t.add_column(c, no_wrap=True, justify="left" if c in ("id", "algo") else "right")
+    for r in rows:
+        t.add_row(r["id"], r["algorithm"], f"{r['timesteps']:,}", _fmt(r["final_return"]))
+    out.print(t)
+
+
+@zoo_app.command("show")
+def zoo_show(
+    entry_id: Annotated[str, typer.Argument(help="Zoo id, e.g. cartpole-i0-s1.")],
+    zoo: ZooOpt = None,
+) -> None:
+    """Show one source's metadata (after a full integrity check).
+
+    Example: multipolar zoo show cartpole-i0-s1
+    """
+    from multipolar_cli.zoo.store import Zoo, describe
+
+    entry = Zoo(zoo).load(entry_id)
+    print(describe(entry.meta))
+
+
+@zoo_app.command("import")
+def zoo_import(
+    files: Annotated[list[Path], typer.Argument(help="Zoo entry files (.safetensors) to add.")],
+    zoo: ZooOpt = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace existing entries.")] = False,
+) -> None:
+    """Add source files from elsewhere after a full integrity check (never executes their content).
+
+    Example: multipolar zoo import ~/Downloads/hopper-i3-s1.safetensors --zoo myzoo
+    """
+    from multipolar_cli.fileio import check_output_dir
+    from multipolar_cli.zoo.store import Zoo, import_entries
+
+    root = Zoo(zoo).root
+    check_output_dir(root, "--zoo")
+    for dest in import_entries(files, root, overwrite):
+        err.print(f"imported {dest}")
+
+
+@zoo_app.command("evaluate")
+def zoo_evaluate(
+    entry_ids: Annotated[str, typer.Argument(help="Zoo id(s): a or a,b,c.")],
+    zoo: ZooOpt = None,
+    episodes: Annotated[int, typer.Option("--episodes", min=1, help="Episodes per policy.")] = 10,
+    seed: Annotated[int, typer.Option("--seed", min=0, max=2**31 - 1000, help="Seed of the first episode.")] = 0,
+    instances_file: Annotated[Optional[Path], typer.Option("--instances", help="Evaluate on this file's --target "
+                                                           "instead of the source's own instance.")] = None,
+    target: Annotated[Optional[int], typer.Option("--target", help="Instance id in --instances.")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """Deterministic returns of sources in their own instance (or a target's), beside a random policy.
+
+    Example: multipolar zoo evaluate cartpole-i0-s1,cartpole-i1-s1 --episodes 10
+    """
+    from multipolar_cli.deploy.evaluate import compare
+    from multipolar_cli.envs import get_family, instances
+    from multipolar_cli.errors import UserError
+    from multipolar_cli.zoo.store import Zoo
+
+    if episodes < 1:
+        raise UserError("--episodes must be at least 1")
+    if (instances_file is None) != (target is None):
+        raise UserError("--instances and --target go together")
+    z = Zoo(zoo)
+    entries = [z.load(i) for i in parse_names(entry_ids, "zoo ids")]
+    inst_set = instances.read(instances_file) if instances_file is not None else None
+    inst = inst_set.get(target) if inst_set is not None else None
+    for e in entries:
+        if inst_set is not None and inst_set.family != e.meta.family:
+            raise UserError(f"source {e.meta.id} is from env {e.meta.family}, the instances are {inst_set.family}")
+    rows = []
+    for e in entries:
+        family = get_family(e.meta.family)
+        params = inst.params if inst is not None else e.meta.instance.params
+        res = compare(family, params, e.actor, episodes, seed)
+        rows.append({"id": e.meta.id, "env": family.name, "evaluated_on": "own instance" if inst is None
+                     else f"instance {inst.id}", **{f"{k}_{m}": v[m] for k, v in res.items() for m in ("mean", "std")},
+                     "episodes": episodes})
+    if as_json:
+        print(json.dumps(rows, indent=2))
+        return
+    t = Table(title=f"returns over {episodes} episodes (seeds {seed}..{seed + episodes - 1}): "
+                    "the source acting deterministically, and uniformly random actions")
+    for c in ("id", "on", "source", "random policy"):
+        t.add_column(c, no_wrap=c == "id")
+    for r in rows:
+        t.add_row(r["id"], r["evaluated_on"], f"{r['source_mean']:.1f} ± {r['source_std']:.1f}",
+                  f"{r['random_mean']:.1f} ± {r['random_std']:.1f}")
+    out.print(t)
+

@@ -1,0 +1,1 @@
+"""After training: a trained target loaded to act, evaluated, or exported (ONNX)."""

@@ -1,0 +1,1 @@
+"""Stage 4, results: the paper's metric, confidence intervals, tables and figures."""
