@@ -79,7 +79,40 @@ def test_forced_attention_reproduces_that_source_discrete(rng):
     for _ in range(30):
         act = model.predict(obs, deterministic=True)[0]
         np.testing.assert_array_equal(act, obs["sources"][:, 1].argmax(1))
+        # Rajendran et al.'s mixture of distributions: the source's action with probability 1,
+        # sampled as well as deterministic, and a finite entropy for PPO's loss
+        t, _ = model.policy.obs_to_tensor(obs)
+        dist = model.policy.get_distribution(t)
+        probs = dist.distribution.probs.detach().numpy()
+        chosen = obs["sources"][:, 1].astype(bool)
+        assert np.all(probs[chosen] == 1.0) and np.all(probs[~chosen] < 1e-37)
+        assert th.isfinite(dist.entropy()).all()
+        np.testing.assert_array_equal(model.predict(obs, deterministic=False)[0], act)
         obs = venv.step(act)[0]
+
+
+def test_discrete_a2t_is_a_mixture_of_distributions(rng):
+    head = A2THead(8, 3, 4, discrete=True)
+    with th.no_grad():
+        head.attention.weight.normal_()
+        head.base.weight.normal_()
+    hs, _, _ = latent(rng, 16, 8, 3, 4)
+    onehot = th.eye(4)[th.as_tensor(rng.integers(0, 4, size=(16, 3)))]
+    x = ((hs[:, :8], hs[:, 8:]), onehot)
+    with th.no_grad():
+        w = head.weights(hs[:, 8:])
+        expected = (w[:, :3, None] * onehot).sum(1) + w[:, 3:] * th.softmax(head.base(hs[:, :8]), -1)
+        probs = th.softmax(head(x), -1)
+    assert th.allclose(probs, expected, atol=1e-6)
+    # the logit variant (method a2t-logits) reads the weighted sum of one-hots and base logits as logits
+    logits_head = A2THead(8, 3, 4, discrete=True, mix="logits")
+    logits_head.load_state_dict(head.state_dict())
+    with th.no_grad():
+        f = logits_head(x)
+        assert th.allclose(f, (w[:, :3, None] * onehot).sum(1) + w[:, 3:] * head.base(hs[:, :8]), atol=1e-6)
+        force_attention(logits_head, 0)  # its documented limit: at most e / (e + D - 1) on the source's action
+        top = th.softmax(logits_head(x), -1).max(-1).values
+    assert th.allclose(top, th.full((16,), np.e / (np.e + 3)), atol=1e-5)
 
 
 def continuous_sources(rng, family, k):

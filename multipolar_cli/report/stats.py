@@ -24,7 +24,7 @@ from safetensors import SafetensorError, safe_open
 
 from multipolar_cli.errors import UserError
 
-METHOD_ORDER = ["mlp", "rpl", "a2t", "multipolar", "multipolar-fixed-agg", "multipolar-no-aux-state"]
+METHOD_ORDER = ["mlp", "rpl", "a2t", "a2t-logits", "multipolar", "multipolar-fixed-agg", "multipolar-no-aux-state"]
 
 
 @dataclass

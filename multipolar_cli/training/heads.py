@@ -41,12 +41,15 @@ Latent = tuple[tuple[th.Tensor, ...], th.Tensor]  # ((h_1, ..., h_B), A_t)
 
 
 class TransferHead(nn.Module):
+    """`discrete`: A_t holds one-hot actions and F(s_t) is read as softmax logits."""
+
     branches = 1  # hidden feature vectors of s_t the head reads
 
-    def __init__(self, hidden_dim: int, n_sources: int, action_dim: int, pre_tanh: bool = False):
+    def __init__(self, hidden_dim: int, n_sources: int, action_dim: int, pre_tanh: bool = False,
+                 discrete: bool = False):
         super().__init__()
         self.hidden_dim, self.n_sources, self.action_dim = hidden_dim, n_sources, action_dim
-        self.pre_tanh = pre_tanh
+        self.pre_tanh, self.discrete = pre_tanh, discrete
 
 
 class MultipolarHead(TransferHead):
@@ -67,8 +70,8 @@ class MultipolarHead(TransferHead):
     """
 
     def __init__(self, hidden_dim: int, n_sources: int, action_dim: int, pre_tanh: bool = False,
-                 adaptive_agg: bool = True, state_aux: bool = True):
-        super().__init__(hidden_dim, n_sources, action_dim, pre_tanh)
+                 discrete: bool = False, adaptive_agg: bool = True, state_aux: bool = True):
+        super().__init__(hidden_dim, n_sources, action_dim, pre_tanh, discrete)
         ones = th.ones(n_sources, action_dim)
         if adaptive_agg:
             self.theta_agg = nn.Parameter(ones)
@@ -97,20 +100,33 @@ class MultipolarHead(TransferHead):
 class A2THead(TransferHead):
     """A2T (Rajendran et al., ICLR 2017) with deterministic sources, as the MULTIPOLAR paper uses it.
 
-        w(s_t)  = softmax(W_att h_att(s_t) + b_att)                  in the simplex over K + 1
-        F(s_t)  = sum_i w_i(s_t) a_i(s_t) + w_{K+1}(s_t) base(s_t)
+        w(s_t) = softmax(W_att h_att(s_t) + b_att)                   in the simplex over K + 1
+
+    Discrete actions (`mix="distribution"`, Rajendran et al.'s form): the policy is the mixture of
+    the sources' action distributions (one-hot: deterministic) and the base network's softmax,
+
+        π(·|s_t) = sum_i w_i(s_t) onehot(a_i(s_t)) + w_{K+1}(s_t) softmax(base(s_t)),
+
+    returned as logits log π, so all attention on source i acts as source i with probability 1.
+    `mix="logits"` (method `a2t-logits`) instead reads the same weighted sum of one-hot actions and
+    base logits as logits. Continuous actions: the weighted sum of the source actions and the base
+    output is the Gaussian mean (PPO); for SAC (`pre_tanh=True`) the base output is squashed into
+    [-1, 1] like the rescaled source actions and the combination moved to pre-squash space,
+    mean = atanh(clip(F)).
 
     Branch 1 is the base network (the MLP baseline: its hidden layers, then `base`); branch 2 the
     attention network (the same hidden architecture, then `attention` with K + 1 outputs). Both last
-    layers start near zero, so the initial weights are uniform. With `pre_tanh=True` (SAC) the base
-    output is squashed into [-1, 1] like the rescaled source actions, and the combination, an action,
-    is moved into pre-squash space: mean = atanh(clip(F)).
+    layers start near zero, so the initial weights are uniform.
     """
 
     branches = 2
 
-    def __init__(self, hidden_dim: int, n_sources: int, action_dim: int, pre_tanh: bool = False):
-        super().__init__(hidden_dim, n_sources, action_dim, pre_tanh)
+    def __init__(self, hidden_dim: int, n_sources: int, action_dim: int, pre_tanh: bool = False,
+                 discrete: bool = False, mix: str = "distribution"):
+        super().__init__(hidden_dim, n_sources, action_dim, pre_tanh, discrete)
+        if mix not in ("distribution", "logits"):
+            raise ValueError(f"unknown A2T mix {mix!r}")
+        self.mix = mix
         self.base = small_linear(hidden_dim, action_dim)
         self.attention = small_linear(hidden_dim, n_sources + 1)
 
@@ -122,8 +138,14 @@ class A2THead(TransferHead):
         base = self.base(h_base)
         if self.pre_tanh:
             base = th.tanh(base)
+        elif self.discrete and self.mix == "distribution":
+            base = th.softmax(base, dim=-1)
         candidates = th.cat([a, base[:, None, :]], dim=1)  # (N, K + 1, D)
         f = (self.weights(h_att)[..., None] * candidates).sum(dim=1)
+        if self.discrete and self.mix == "distribution":
+            # log of a distribution is a valid logit vector; the floor keeps log 0 (a source's
+            # zero-probability actions under full attention) finite for the entropy and its gradient
+            return th.log(f.clamp_min(th.finfo(f.dtype).tiny))
         return to_pre_tanh(f) if self.pre_tanh else f
 
 
@@ -134,6 +156,7 @@ METHODS: dict[str, tuple[type[TransferHead], dict]] = {
     "multipolar-fixed-agg": (MultipolarHead, {"adaptive_agg": False}),
     "multipolar-no-aux-state": (MultipolarHead, {"state_aux": False}),
     "a2t": (A2THead, {}),
+    "a2t-logits": (A2THead, {"mix": "logits"}),
 }
 
 ALL_METHODS = ("mlp", *METHODS)

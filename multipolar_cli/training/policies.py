@@ -132,7 +132,8 @@ class MultipolarPolicy(ActorCriticPolicy):
         k, d = self.observation_space["sources"].shape
         # The transfer head replaces the plain linear action net SB3 just built; its own init
         # (theta_agg = 1, last layers with gain 0.01) must survive, so it comes after.
-        self.action_net = self.head_class(self.mlp_extractor.hidden_dim_pi, k, d, **self.head_options)
+        self.action_net = self.head_class(self.mlp_extractor.hidden_dim_pi, k, d,
+                                          discrete=isinstance(self.action_space, spaces.Discrete), **self.head_options)
         self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
