@@ -22,7 +22,7 @@ from multipolar_cli.envs import get_family
 from multipolar_cli.deploy.evaluate import compare
 from multipolar_cli.envs.instances import read
 from multipolar_cli.zoo.sources import SourceActor
-from multipolar_cli.training.jobs import env_spaces
+from multipolar_cli.zoo.store import env_spaces
 from multipolar_cli.zoo.store import Zoo, save_source, shipped_zoo
 
 gains = np.array([0.05, 0.1, 1.0, 0.5], dtype=np.float32)  # x, x_dot, theta, theta_dot

@@ -91,7 +91,7 @@ def test_training_leaves_no_log_folder_behind(tmp_path, monkeypatch):
 
 
 def meta_for(family, params, cfg, entry_id="t-src", **kw):
-    from multipolar_cli.training.jobs import env_spaces
+    from multipolar_cli.zoo.store import env_spaces
 
     obs_spec, act_spec = env_spaces(family, params)
     return {"id": entry_id, "family": family.name, "env_id": family.env_id,
@@ -180,7 +180,7 @@ def rewrite(path, mutate_meta=None, mutate_tensors=None, keep_hash=True):
 
 def test_metadata_failing_validation_is_refused(tmp_path, rng):
     path = _valid_entry(tmp_path, rng)
-    rewrite(path, mutate_meta=lambda m: m.update(algorithm="dqn"))
+    rewrite(path, mutate_meta=lambda m: m.update(algorithm="bogus"))
     with pytest.raises(UserError, match="metadata fails validation"):
         load_source(path)
     rewrite(path, mutate_meta=lambda m: m.update(algorithm="ppo", surprise=1))

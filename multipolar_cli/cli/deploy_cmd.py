@@ -37,7 +37,7 @@ def evaluate(
     targets = [(d, load_target(d, zoo)) for d in run_dirs]  # every folder checked before any episode runs
     rows = []
     for d, target in targets:
-        r = episode_returns(target.family, target.params, target.act, episodes, seed)
+        r = episode_returns(target.family, target.params, target.act, episodes, seed, target.physics)
         rows.append({"run": d.name, "env": target.family.name, "method": target.config["method"],
                      "mean": float(sum(r) / len(r)), "min": min(r), "max": max(r), "episodes": len(r)})
     if as_json:

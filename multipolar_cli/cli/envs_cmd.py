@@ -26,7 +26,9 @@ def envs_cmd(as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")
 
     if as_json:
         data = [{"env": f.name, "env_id": f.env_id, "algorithm": f.algorithm, "paper_table": f.paper_table,
-                 "params": {p.name: {"low": p.low, "high": p.high, "doc": p.doc} for p in f.params}}
+                 "params": {p.name: {"low": p.low, "high": p.high, "default": p.default, "doc": p.doc}
+                            for p in f.params},
+                 "physics": {"correct": "the default", **{v.name: v.doc for v in f.physics_variants}}}
                 for f in FAMILIES.values()]
         print(json.dumps(data, indent=2))
         return
@@ -40,6 +42,8 @@ def envs_cmd(as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")
         for p in f.params:  # Text: the docs' units, e.g. [m], are not rich markup
             t.add_row(p.name, Text(f"[{p.low:g}, {p.high:g}]"), Text(p.doc))
         out.print(t)
+        for v in f.physics_variants:
+            out.print(Text(f"  --physics {v.name}: {v.doc}"))
 
 
 @app.command("sample-envs")
@@ -49,6 +53,9 @@ def sample_envs(
     output: Annotated[Path, typer.Option("-o", "--output", help="JSON file to write.")],
     seed: Annotated[int, typer.Option("--seed", min=0, max=2**32 - 1, help="Sampling seed: same seed, same file.")] = 0,
     ranges: Annotated[list[str], typer.Option("--range", help="Override a range: name=low:high (repeatable).")] = [],
+    physics: Annotated[str, typer.Option("--physics", help="How the parameters reach the simulator: correct "
+                                         "(default) or a family's variant, e.g. cartpole's original (the "
+                                         "authors' code; see `multipolar envs`).")] = "correct",
 ) -> None:
     """Sample N environment instances from the paper's parameter ranges into a JSON file.
 
@@ -56,7 +63,8 @@ def sample_envs(
     """
     from multipolar_cli.envs import instances
 
-    inst = instances.sample(env, n, seed, ranges)
+    inst = instances.sample(env, n, seed, ranges, physics)
     instances.write(inst, output)
-    err.print(f"wrote {len(inst.instances)} {env} instances to {output}")
+    note = "" if physics == "correct" else f" ({physics} physics)"
+    err.print(f"wrote {len(inst.instances)} {env} instances{note} to {output}")
 

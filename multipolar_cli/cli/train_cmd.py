@@ -61,7 +61,7 @@ def train_source(
     for i in parse_ints(ids, "--ids"):
         inst = inst_set.get(i)
         for s in parse_ints(seeds, "--seeds"):
-            entry = source_id(family.name, i, s)
+            entry = source_id(family.name, i, s, inst.physics)
             if zoo_obj.path(entry).exists() and not overwrite:
                 raise UserError(f"zoo entry {entry} already exists in {zoo_obj.root} (pass --overwrite to replace it)")
             plan.append(SourceJob(family=family.name, instance=inst.model_dump(), seed=s,
@@ -113,6 +113,8 @@ def transfer(
     jobs: JobsOpt = 1,
     sets: SetOpt = [],
     config: ConfigOpt = None,
+    mix_physics: Annotated[bool, typer.Option("--mix-physics", help="Allow sources trained under another "
+                                              "physics than the target's (e.g. cartpole original).")] = False,
     allow_own_source: Annotated[bool, typer.Option("--allow-own-source",
                                                    help="Allow a source trained on the target's instance.")] = False,
     overwrite: OverwriteRunsOpt = False,
@@ -139,7 +141,7 @@ def transfer(
     plan = []
     for t in targets:
         for m in methods:
-            check_sources(family, t, entries, m, allow_own=allow_own_source)
+            check_sources(family, t, entries, m, allow_own=allow_own_source, mix_physics=mix_physics)
             for s in seeds:
                 plan.append(make_transfer_job(family, t, m, s, cfg, entries, zoo_obj, runs, str(instances_file),
                                               overwrite))
@@ -169,6 +171,8 @@ def sweep(
     config: ConfigOpt = None,
     overwrite: OverwriteRunsOpt = False,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the plan, run nothing.")] = False,
+    mix_physics: Annotated[bool, typer.Option("--mix-physics", help="Draw sources trained under any physics, "
+                                              "not only the targets'.")] = False,
     threads: ThreadsOpt = 1,
 ) -> None:
     """The paper's protocol: per target, random K-source sets from the zoo x methods x seeds.
@@ -196,7 +200,7 @@ def sweep(
             _warn(f"skipped {p}")
     plan = sweep_lib.plan(family, [inst_set.get(t) for t in parse_ints(targets, "--targets")], method_list,
                           parse_ints(seeds, "--seeds"), cfg, entries, zoo_obj, runs, k, source_sets,
-                          sampling_seed, str(instances_file), overwrite)
+                          sampling_seed, str(instances_file), overwrite, mix_physics)
     if dry_run:
         for job in plan:
             print(f"{job.name}\t{','.join(job.sources) or '-'}")

@@ -47,11 +47,11 @@ def zoo_list(
         print(json.dumps(rows, indent=2))
         return
     t = Table(title=f"zoo {z.root} ({len(rows)} sources)")
-    # the id is <env>-i<instance>-s<seed>; --json has every field
-    for c in ("id", "algo", "timesteps", "final return"):
-        t.add_column(c, no_wrap=True, justify="left" if c in ("id", "algo") else "right")
+    # the id is <env>[-<physics>]-i<instance>-s<seed>; --json has every field
+    for c in ("id", "algo", "physics", "timesteps", "final return"):
+        t.add_column(c, no_wrap=True, justify="left" if c in ("id", "algo", "physics") else "right")
     for r in rows:
-        t.add_row(r["id"], r["algorithm"], f"{r['timesteps']:,}", _fmt(r["final_return"]))
+        t.add_row(r["id"], r["algorithm"], r["physics"], f"{r['timesteps']:,}", _fmt(r["final_return"]))
     out.print(t)
 
 
@@ -89,6 +89,23 @@ def zoo_import(
         err.print(f"imported {dest}")
 
 
+@zoo_app.command("upgrade")
+def zoo_upgrade(
+    files: Annotated[list[Path], typer.Argument(help="Zoo files in format 1 (multipolar 0.1) to rewrite in place.")],
+) -> None:
+    """Re-hash format-1 zoo files (multipolar 0.1) as format 2, whose hash covers all metadata.
+
+    Format 1 hashed only the weights and the fields that change actions: upgrade only files you
+    made or trust, since their other metadata (e.g. final return, instance) cannot be checked.
+
+    Example: multipolar zoo upgrade myzoo/*.safetensors
+    """
+    from multipolar_cli.zoo.store import upgrade_v1
+
+    for f in files:
+        err.print(f"upgraded {upgrade_v1(f)}")
+
+
 @zoo_app.command("evaluate")
 def zoo_evaluate(
     entry_ids: Annotated[str, typer.Argument(help="Zoo id(s): a or a,b,c.")],
@@ -107,7 +124,7 @@ def zoo_evaluate(
     from multipolar_cli.deploy.evaluate import compare
     from multipolar_cli.envs import get_family, instances
     from multipolar_cli.errors import UserError
-    from multipolar_cli.zoo.store import Zoo
+    from multipolar_cli.zoo.store import Zoo, check_fits
 
     if episodes < 1:
         raise UserError("--episodes must be at least 1")
@@ -120,11 +137,14 @@ def zoo_evaluate(
     for e in entries:
         if inst_set is not None and inst_set.family != e.meta.family:
             raise UserError(f"source {e.meta.id} is from env {e.meta.family}, the instances are {inst_set.family}")
+    where = [(e, inst.params if inst is not None else e.meta.instance.params,
+              inst.physics if inst is not None else e.meta.instance.physics) for e in entries]
+    for e, params, physics in where:  # every source checked against its env before any episode runs
+        check_fits(get_family(e.meta.family), params, [e], physics)
     rows = []
-    for e in entries:
+    for e, params, physics in where:
         family = get_family(e.meta.family)
-        params = inst.params if inst is not None else e.meta.instance.params
-        res = compare(family, params, e.actor, episodes, seed)
+        res = compare(family, params, e.actor, episodes, seed, physics)
         rows.append({"id": e.meta.id, "env": family.name, "evaluated_on": "own instance" if inst is None
                      else f"instance {inst.id}", **{f"{k}_{m}": v[m] for k, v in res.items() for m in ("mean", "std")},
                      "episodes": episodes})

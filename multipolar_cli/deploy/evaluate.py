@@ -6,13 +6,13 @@ from collections.abc import Callable, Mapping
 
 import numpy as np
 
-from multipolar_cli.envs import EnvFamily
+from multipolar_cli.envs import DEFAULT_PHYSICS, EnvFamily
 from multipolar_cli.zoo.sources import SourceActor, SourceBank
 
 
 def episode_returns(family: EnvFamily, params: Mapping[str, float], act: Callable[[np.ndarray], np.ndarray],
-                    episodes: int, seed: int) -> list[float]:
-    env = family.make(params)
+                    episodes: int, seed: int, physics: str = DEFAULT_PHYSICS) -> list[float]:
+    env = family.make(params, physics)
     returns = []
     try:
         for ep in range(episodes):
@@ -44,10 +44,10 @@ def random_policy(family: EnvFamily, params: Mapping[str, float], seed: int) -> 
 
 
 def compare(family: EnvFamily, params: Mapping[str, float], actor: SourceActor, episodes: int = 10,
-            seed: int = 0) -> dict[str, dict[str, float]]:
+            seed: int = 0, physics: str = DEFAULT_PHYSICS) -> dict[str, dict[str, float]]:
     """Mean and std of the source's deterministic returns and of a random policy's, same episode seeds."""
     out = {}
     for name, policy in (("source", source_policy(actor)), ("random", random_policy(family, params, seed))):
-        r = episode_returns(family, params, policy, episodes, seed)
+        r = episode_returns(family, params, policy, episodes, seed, physics)
         out[name] = {"mean": float(np.mean(r)), "std": float(np.std(r)), "episodes": len(r)}
     return out

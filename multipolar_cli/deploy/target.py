@@ -23,7 +23,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 from stable_baselines3.sac.policies import SACPolicy
 
 from multipolar_cli.training.config import ACTIVATIONS, resolve
-from multipolar_cli.envs import EnvFamily, get_family
+from multipolar_cli.envs import DEFAULT_PHYSICS, EnvFamily, get_family
 from multipolar_cli.errors import UserError
 from multipolar_cli.training.policies import MultipolarPolicy, MultipolarSACPolicy
 from multipolar_cli.zoo.sources import SourceActions, SourceBank, normalize_obs
@@ -44,6 +44,10 @@ class Target:
     @property
     def params(self) -> dict[str, float]:
         return self.config["target"]["params"]
+
+    @property
+    def physics(self) -> str:
+        return self.config["target"].get("physics", DEFAULT_PHYSICS)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Deterministic action(s) for raw observation(s) of shape (obs_dim,) or (N, obs_dim)."""

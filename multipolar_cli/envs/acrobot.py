@@ -6,7 +6,7 @@ from collections.abc import Mapping
 
 import gymnasium as gym
 
-from multipolar_cli.envs.base import EnvFamily, Param
+from multipolar_cli.envs.base import EnvFamily, Param, with_defaults
 
 PARAMS = (
     Param("length_1", 0.3, 1.3, "link 1 length `LINK_LENGTH_1` [m] (default 1)"),
@@ -17,6 +17,7 @@ PARAMS = (
     Param("com_2", 0.05, 0.95, "link 2 centre of mass, fraction of link 2's length (default 0.5)", valid_high=1.0),
     Param("moi", 0.25, 1.5, "moment of inertia of both links `LINK_MOI` [kg m^2] (default 1)"),
 )
+PARAMS = with_defaults(PARAMS, length_1=1.0, length_2=1.0, mass_1=1.0, mass_2=1.0, com_1=0.5, com_2=0.5, moi=1.0)
 
 
 def apply(env: gym.Env, params: Mapping[str, float]) -> gym.Env:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -24,6 +25,29 @@ class Param:
     valid_low: float = 0.0
     valid_high: float = math.inf
     valid_low_inclusive: bool = False
+    default: float | None = None  # the stock env's value (`--default-instance`), if it has one
+
+
+def with_defaults(params: tuple[Param, ...], **defaults: float) -> tuple[Param, ...]:
+    """The table with each named parameter's stock value filled in."""
+    unknown = set(defaults) - {p.name for p in params}
+    if unknown:
+        raise ValueError(f"defaults for unknown parameters {sorted(unknown)}")
+    return tuple(dataclasses.replace(p, default=defaults.get(p.name, p.default)) for p in params)
+
+
+Apply = Callable[[gym.Env, Mapping[str, float]], gym.Env]  # sets the parameters on a fresh env (may wrap it)
+
+DEFAULT_PHYSICS = "correct"
+
+
+@dataclass(frozen=True)
+class Physics:
+    """Another way of applying the same parameter table, e.g. to reproduce a published code's bug."""
+
+    name: str
+    apply: Apply
+    doc: str
 
 
 @dataclass(frozen=True)
@@ -32,12 +56,24 @@ class EnvFamily:
     env_id: str
     paper_table: str
     params: tuple[Param, ...]
-    # apply(env, params) -> env: sets the parameters on a freshly made env (may wrap it).
-    apply: Callable[[gym.Env, Mapping[str, float]], gym.Env]
+    apply: Apply  # the family's physics, named DEFAULT_PHYSICS
     algorithm: str  # "ppo" or "sac"
     preset: Mapping[str, Any]  # the paper's hyperparameters (reference-facts section 1)
     make_kwargs: Mapping[str, Any] = field(default_factory=dict)
     notes: str = ""
+    physics_variants: tuple[Physics, ...] = ()  # besides DEFAULT_PHYSICS
+
+    @property
+    def physics_names(self) -> list[str]:
+        return [DEFAULT_PHYSICS, *(v.name for v in self.physics_variants)]
+
+    def check_physics(self, physics: str) -> None:
+        if physics not in self.physics_names:
+            raise UserError(f"{self.name} has no physics {physics!r} (known: {', '.join(self.physics_names)})")
+
+    def _apply(self, physics: str) -> Apply:
+        self.check_physics(physics)
+        return next((v.apply for v in self.physics_variants if v.name == physics), self.apply)
 
     @property
     def param_names(self) -> list[str]:
@@ -48,6 +84,12 @@ class EnvFamily:
             if p.name == name:
                 return p
         raise UserError(f"{self.name} has no parameter {name!r} (known: {', '.join(self.param_names)})")
+
+    def default_params(self) -> dict[str, float] | None:
+        """The stock env's parameters, or None if a parameter has no stock value."""
+        if any(p.default is None for p in self.params):
+            return None
+        return {p.name: float(p.default) for p in self.params}
 
     def default_ranges(self) -> dict[str, tuple[float, float]]:
         return {p.name: (p.low, p.high) for p in self.params}
@@ -64,11 +106,12 @@ class EnvFamily:
         for p in self.params:
             check_value(p, float(params[p.name]))
 
-    def make(self, params: Mapping[str, float], **kwargs: Any) -> gym.Env:
-        """A new, independent env instance with these parameters applied."""
+    def make(self, params: Mapping[str, float], physics: str = DEFAULT_PHYSICS, **kwargs: Any) -> gym.Env:
+        """A new, independent env instance with these parameters applied (under `physics`)."""
         self.check_params(params)
+        apply = self._apply(physics)
         env = gym.make(self.env_id, **{**self.make_kwargs, **kwargs})
-        return self.apply(env, {k: float(v) for k, v in params.items()})
+        return apply(env, {k: float(v) for k, v in params.items()})
 
 
 def check_value(p: Param, value: float, what: str = "value") -> None:

@@ -39,7 +39,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from multipolar_cli.envs.base import EnvFamily, Param
+from multipolar_cli.envs.base import EnvFamily, Param, with_defaults
 
 try:
     _LIBC: Any = ctypes.CDLL(None)
@@ -237,6 +237,8 @@ HOPPER_PARAMS = (
           "(PyBullet default 0)", valid_low_inclusive=True),
     Param("mass", 0.7, 1.1, "multiplier of every link's mass and inertia (default 1)"),
 )
+HOPPER_PARAMS = with_defaults(HOPPER_PARAMS, leg_length=0.5, foot_length=0.39, thigh_length=0.45, torso_length=0.4, damping=0.0,
+                              friction=0.8, armature=0.0, mass=1.0)
 
 ANKLE_Z = 0.1  # hopper.xml's ankle height: the foot stays on the ground, everything above it moves
 
@@ -287,6 +289,7 @@ ANT_PARAMS = (
           "(PyBullet default 0)", valid_low_inclusive=True),
     Param("mass", 0.7, 1.1, "multiplier of every link's mass and inertia (default 1)"),
 )
+ANT_PARAMS = with_defaults(ANT_PARAMS, leg_length=1.0, damping=0.0, friction=1.5, armature=0.0, mass=1.0)
 
 
 def ant_mjcf(root: ET.Element, params: Mapping[str, float]) -> None:
@@ -334,6 +337,8 @@ PENDULUM_SWINGUP_PARAMS = (
     # The paper lists gravity as [-11, -7]; the scene stores its magnitude.
     Param("gravity", 7.0, 11.0, "gravity magnitude g [m/s^2] (default 9.8)", valid_low_inclusive=True),
 )
+PENDULUM_SWINGUP_PARAMS = with_defaults(PENDULUM_SWINGUP_PARAMS, pole_length=0.6, damping=0.0, friction=0.0, armature=0.0,
+                                        mass=1.0, gravity=9.8)
 
 
 def pendulum_mjcf(root: ET.Element, params: Mapping[str, float]) -> None:

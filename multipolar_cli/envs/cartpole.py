@@ -6,7 +6,7 @@ from collections.abc import Mapping
 
 import gymnasium as gym
 
-from multipolar_cli.envs.base import EnvFamily, Param
+from multipolar_cli.envs.base import EnvFamily, Param, Physics, with_defaults
 
 PARAMS = (
     # gymnasium's `length` is half the pole's length (default 0.5); the paper's range applies to it,
@@ -18,20 +18,35 @@ PARAMS = (
     Param("pole_mass", 0.1, 3.0, "pole mass `masspole` [kg] (default 0.1)"),
     Param("cart_mass", 0.3, 4.0, "cart mass `masscart` [kg] (default 1.0)"),
 )
+PARAMS = with_defaults(PARAMS, length=0.5, force=10.0, gravity=9.8, pole_mass=0.1, cart_mass=1.0)
 
 
-def apply(env: gym.Env, params: Mapping[str, float]) -> gym.Env:
+def apply_original(env: gym.Env, params: Mapping[str, float]) -> gym.Env:
+    """The authors' wrapper: the attributes are set after construction, and nothing more."""
     u = env.unwrapped
     u.length = params["length"]
     u.force_mag = params["force"]
     u.gravity = params["gravity"]
     u.masspole = params["pole_mass"]
     u.masscart = params["cart_mass"]
+    return env
+
+
+def apply(env: gym.Env, params: Mapping[str, float]) -> gym.Env:
+    u = apply_original(env, params).unwrapped
     # CartPoleEnv caches these two in __init__; without recomputing them the masses and the
     # length would not reach the dynamics (the authors' original code fell into this).
     u.total_mass = u.masspole + u.masscart
     u.polemass_length = u.masspole * u.length
     return env
+
+
+ORIGINAL = Physics(
+    name="original",
+    apply=apply_original,
+    doc="the authors' code: total_mass (1.1) and polemass_length (0.05) stay at gymnasium's cached defaults, "
+        "so cart_mass has no effect and pole_mass acts only in the pole-acceleration denominator",
+)
 
 
 # rl-baselines-zoo / the authors' stable-baselines settings (reference-facts section 1).
@@ -63,4 +78,5 @@ FAMILY = EnvFamily(
     apply=apply,
     algorithm="ppo",
     preset=PRESET,
+    physics_variants=(ORIGINAL,),
 )

@@ -13,7 +13,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from multipolar_cli import __version__
-from multipolar_cli.envs import get_family
+from multipolar_cli.envs import DEFAULT_PHYSICS, get_family
 from multipolar_cli.envs.base import check_value
 from multipolar_cli.errors import UserError
 from multipolar_cli.fileio import atomic_write_text
@@ -33,11 +33,14 @@ class Instance(BaseModel):
     model_config = ConfigDict(extra="forbid")
     id: int
     params: dict[str, float]
+    physics: str = DEFAULT_PHYSICS  # set from its file's `physics`; not written per instance
 
     def key(self, family: str) -> str:
         """Identity of the dynamics themselves, independent of file and id."""
-        blob = json.dumps({"family": family, "params": self.params}, sort_keys=True)
-        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+        ident: dict = {"family": family, "params": self.params}
+        if self.physics != DEFAULT_PHYSICS:  # keys of default-physics instances stay what they were
+            ident["physics"] = self.physics
+        return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]
 
 
 class InstanceSet(BaseModel):
@@ -45,6 +48,7 @@ class InstanceSet(BaseModel):
     format: Literal["multipolar.instances"] = FORMAT
     version: Literal[1] = FORMAT_VERSION
     family: str
+    physics: str = DEFAULT_PHYSICS  # how the parameters reach the simulator (`multipolar envs` lists them)
     seed: int
     ranges: dict[str, Range]
     instances: list[Instance] = Field(min_length=1)
@@ -53,6 +57,11 @@ class InstanceSet(BaseModel):
     @model_validator(mode="after")
     def _consistent(self) -> InstanceSet:
         family = get_family(self.family)
+        family.check_physics(self.physics)
+        for inst in self.instances:
+            if "physics" in inst.model_fields_set and inst.physics != self.physics:
+                raise ValueError(f"instance {inst.id} has physics {inst.physics!r}, the file {self.physics!r}")
+            inst.physics = self.physics
         if set(self.ranges) != set(family.param_names):
             raise ValueError(f"ranges must cover exactly {', '.join(family.param_names)}")
         ids = [i.id for i in self.instances]
@@ -84,9 +93,12 @@ def parse_range(text: str) -> tuple[str, float, float]:
         raise UserError(f"invalid range {text!r}: expected name=low:high, e.g. length=0.5:1.5") from None
 
 
-def sample(family_name: str, n: int, seed: int, overrides: Sequence[str] = ()) -> InstanceSet:
-    """N instances drawn uniformly from the paper's ranges (or user overrides), reproducibly from `seed`."""
+def sample(family_name: str, n: int, seed: int, overrides: Sequence[str] = (),
+           physics: str = DEFAULT_PHYSICS) -> InstanceSet:
+    """N instances drawn uniformly from the paper's ranges (or user overrides), reproducibly from `seed`.
+    The physics does not change the draws: the same seed gives the same parameters under each."""
     family = get_family(family_name)
+    family.check_physics(physics)
     if n <= 0:
         raise UserError(f"-n must be a positive number of instances, got {n}")
     ranges = family.default_ranges()
@@ -110,6 +122,7 @@ def sample(family_name: str, n: int, seed: int, overrides: Sequence[str] = ()) -
         instances.append(Instance(id=i, params=params))
     return InstanceSet(
         family=family.name,
+        physics=physics,
         seed=seed,
         ranges={k: Range(low=lo, high=hi) for k, (lo, hi) in ranges.items()},
         instances=instances,
@@ -117,7 +130,7 @@ def sample(family_name: str, n: int, seed: int, overrides: Sequence[str] = ()) -
 
 
 def write(instances: InstanceSet, path: str | Path) -> Path:
-    text = instances.model_dump_json(indent=2) + "\n"
+    text = instances.model_dump_json(indent=2, exclude={"instances": {"__all__": {"physics"}}}) + "\n"
     # Round-trip through the validator before anything touches the disk.
     InstanceSet.model_validate_json(text)
     return atomic_write_text(path, text)
@@ -135,5 +148,7 @@ def read(path: str | Path) -> InstanceSet:
         raise UserError(f"instances file {path} is invalid: {e}") from None
 
 
-def same_dynamics(a: Mapping[str, float], b: Mapping[str, float]) -> bool:
-    return a.keys() == b.keys() and all(math.isclose(a[k], b[k], rel_tol=0, abs_tol=1e-12) for k in a)
+def same_dynamics(a: Mapping[str, float], b: Mapping[str, float], physics_a: str = DEFAULT_PHYSICS,
+                  physics_b: str = DEFAULT_PHYSICS) -> bool:
+    return physics_a == physics_b and a.keys() == b.keys() and \
+        all(math.isclose(a[k], b[k], rel_tol=0, abs_tol=1e-12) for k in a)

@@ -16,7 +16,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.envs.box2d import lunar_lander
 
-from multipolar_cli.envs.base import EnvFamily, Param
+from multipolar_cli.envs.base import EnvFamily, Param, with_defaults
 
 ENV_ID = "multipolar/LunarLanderContinuous-v3"
 
@@ -29,6 +29,8 @@ PARAMS = (
     Param("side_engine_power", 0.5, 2.0, "`SIDE_ENGINE_POWER` (default 0.6)"),
     Param("side_engine_away", 8.0, 18.0, "`SIDE_ENGINE_AWAY`, side engines' horizontal offset (default 12)"),
 )
+PARAMS = with_defaults(PARAMS, side_engine_height=14.0, scale=30.0, initial_random=1000.0, main_engine_power=13.0,
+                       side_engine_power=0.6, side_engine_away=12.0)
 
 GLOBALS = {
     "side_engine_height": "SIDE_ENGINE_HEIGHT",

@@ -19,7 +19,7 @@ import stable_baselines3
 import torch as th
 from safetensors.numpy import save_file
 from gymnasium import spaces
-from stable_baselines3 import PPO, SAC
+from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import Logger
@@ -29,23 +29,25 @@ from torch import nn
 from multipolar_cli import __version__
 from multipolar_cli.training.callbacks import EpisodeLog, Progress, ProgressFn, Snapshots
 from multipolar_cli.training.config import ACTIVATIONS, TrainConfig, resolve
-from multipolar_cli.envs import EnvFamily, get_family
+from multipolar_cli.envs import DEFAULT_PHYSICS, EnvFamily, get_family
 from multipolar_cli.errors import UserError
 from multipolar_cli.fileio import atomic_write, atomic_write_json, atomic_write_text
 from multipolar_cli.training.heads import theta_agg
 from multipolar_cli.envs.instances import Instance, same_dynamics
 from multipolar_cli.training.policies import MultipolarPolicy, MultipolarSACPolicy
+from multipolar_cli.training.ppo import PPO
 from multipolar_cli.zoo.sources import SourceActions, SourceActor, SourceBank
-from multipolar_cli.zoo.store import SpaceSpec, Zoo, ZooEntry, save_source
+from multipolar_cli.zoo.store import Zoo, ZooEntry, check_fits, env_spaces, save_source
 
 # ----------------------------------------------------------------------------------------------
 # environments and models
 
 
 def make_venv(family: EnvFamily, params: dict[str, float], cfg: TrainConfig, seed: int,
-              bank: SourceBank | None = None) -> VecEnv:
+              bank: SourceBank | None = None, physics: str = DEFAULT_PHYSICS) -> VecEnv:
     """n_envs Monitor-wrapped copies of one instance -> [SourceActions] -> [VecNormalize]."""
-    venv: VecEnv = make_vec_env(lambda: family.make(params), n_envs=cfg.n_envs, seed=seed, vec_env_cls=DummyVecEnv)
+    venv: VecEnv = make_vec_env(lambda: family.make(params, physics), n_envs=cfg.n_envs, seed=seed,
+                                vec_env_cls=DummyVecEnv)
     if bank is not None:
         venv = SourceActions(venv, bank)
     if cfg.normalize_obs or cfg.normalize_reward:
@@ -120,14 +122,6 @@ def deterministic_actor(model: BaseAlgorithm, cfg: TrainConfig) -> SourceActor:
     )
 
 
-def env_spaces(family: EnvFamily, params: dict[str, float]) -> tuple[SpaceSpec, SpaceSpec]:
-    env = family.make(params)
-    try:
-        return SpaceSpec.of(env.observation_space, bounds=False), SpaceSpec.of(env.action_space, bounds=True)
-    finally:
-        env.close()
-
-
 def _learn(model: BaseAlgorithm, timesteps: int, report: ProgressFn, extra: Sequence = ()) -> EpisodeLog:
     episodes = EpisodeLog()
     model.learn(total_timesteps=timesteps, callback=[episodes, Progress(report, episodes), *extra])
@@ -168,15 +162,17 @@ def steps_trained(config: dict) -> int:
     return -(-budget // rollout) * rollout
 
 
-def source_id(family: str, instance_id: int, seed: int) -> str:
-    return f"{family}-i{instance_id}-s{seed}"
+def source_id(family: str, instance_id: int, seed: int, physics: str = DEFAULT_PHYSICS) -> str:
+    """`cartpole-i3-s1`; under another physics than the default its name says so: `cartpole-original-i3-s1`."""
+    tag = "" if physics == DEFAULT_PHYSICS else f"-{physics}"
+    return f"{family}{tag}-i{instance_id}-s{seed}"
 
 
 def train_source(job: SourceJob, report: ProgressFn) -> dict[str, Any]:
     family = get_family(job.family)
     inst = Instance.model_validate(job.instance)
     cfg = resolve(family, job.config)
-    venv = make_venv(family, inst.params, cfg, job.seed)
+    venv = make_venv(family, inst.params, cfg, job.seed, physics=inst.physics)
     try:
         model = build_model(cfg, venv, job.seed)
         episodes = _learn(model, cfg.timesteps, report)
@@ -190,7 +186,7 @@ def train_source(job: SourceJob, report: ProgressFn) -> dict[str, Any]:
         "family": family.name,
         "env_id": family.env_id,
         "instance": {"id": inst.id, "params": inst.params, "key": inst.key(family.name),
-                     "file": job.instances_file},
+                     "file": job.instances_file, "physics": inst.physics},
         "algorithm": cfg.algorithm,
         "hyperparameters": cfg.model_dump(mode="json"),
         "seed": job.seed,
@@ -234,25 +230,22 @@ class TransferJob:
 
 
 def check_sources(family: EnvFamily, target: Instance, entries: Sequence[ZooEntry], method: str,
-                  allow_own: bool = False) -> None:
+                  allow_own: bool = False, mix_physics: bool = False) -> None:
     """Refuse sources that cannot be aggregated for this target, with the reason."""
     if method == "mlp":
         return
     if not entries:
         raise UserError(f"method {method} needs at least one source (--sources a,b,c)")
-    obs_spec, act_spec = env_spaces(family, target.params)
     ids = [e.meta.id for e in entries]
     if len(set(ids)) != len(ids):
         raise UserError(f"--sources lists {next(i for i in ids if ids.count(i) > 1)} more than once")
+    check_fits(family, target.params, entries, target.physics)
     for e in entries:
         m = e.meta
-        if m.family != family.name:
-            raise UserError(f"source {m.id} is from env {m.family}, the target is {family.name}")
-        if m.observation_space != obs_spec:
-            raise UserError(f"source {m.id} observes {m.observation_space.shape}, the target {obs_spec.shape}")
-        if m.action_space != act_spec:
-            raise UserError(f"source {m.id} acts in a different action space than the target")
-        if not allow_own and same_dynamics(m.instance.params, target.params):
+        if not mix_physics and m.instance.physics != target.physics:
+            raise UserError(f"source {m.id} was trained under {m.instance.physics} physics, the target runs "
+                            f"{target.physics} physics (pass --mix-physics to use it anyway)")
+        if not allow_own and same_dynamics(m.instance.params, target.params, m.instance.physics, target.physics):
             raise UserError(f"source {m.id} was trained on the target's own instance "
                             f"(pass --allow-own-source to use it anyway)")
 
@@ -265,6 +258,7 @@ def sources_for(method: str, entries: Sequence[ZooEntry]) -> list[ZooEntry]:
 
 
 def run_name(family: str, method: str, k: int, instance_id: int, seed: int, fingerprint: dict) -> str:
+    """`<family>-<method>-k<K>-i<target>-s<seed>-<digest of everything that determines the run>`."""
     digest = hashlib.sha256(json.dumps(fingerprint, sort_keys=True).encode()).hexdigest()[:8]
     return f"{family}-{method}-k{k}-i{instance_id}-s{seed}-{digest}"
 
@@ -276,7 +270,11 @@ def make_transfer_job(family: EnvFamily, target: Instance, method: str, seed: in
     ids = [e.meta.id for e in used]
     hashes = [e.meta.content_hash for e in used]
     config = cfg.model_dump(mode="json")
-    fingerprint = {"params": target.params, "sources": hashes, "config": config, "method": method, "seed": seed}
+    # unset optional hyperparameters (None) and the default physics leave the identity of older runs alone
+    fingerprint = {"params": target.params, "sources": hashes, "method": method, "seed": seed,
+                   "config": {k: v for k, v in config.items() if v is not None}}
+    if target.physics != DEFAULT_PHYSICS:
+        fingerprint["physics"] = target.physics
     name = run_name(family.name, method, len(used), target.id, seed, fingerprint)
     return TransferJob(
         family=family.name, instance=target.model_dump(), method=method, seed=seed, config=config,
@@ -309,7 +307,7 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
         "name": job.name, "env": family.name, "env_id": family.env_id, "method": job.method,
         "k": len(job.sources), "seed": job.seed, "timesteps": cfg.timesteps,
         "target": {"id": inst.id, "params": inst.params, "key": inst.key(family.name),
-                   "instances_file": job.meta.get("instances_file")},
+                   "instances_file": job.meta.get("instances_file"), "physics": inst.physics},
         "sources": [{"id": i, "content_hash": h} for i, h in zip(job.sources, job.source_hashes)],
         "zoo": job.zoo, "hyperparameters": job.config, "versions": _versions(),
     }
@@ -325,7 +323,7 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
             if [e.meta.content_hash for e in entries] != job.source_hashes:
                 raise UserError("a source changed in the zoo since the run was planned")
             bank = SourceBank([e.actor for e in entries])
-        venv = make_venv(family, inst.params, cfg, job.seed, bank)
+        venv = make_venv(family, inst.params, cfg, job.seed, bank, physics=inst.physics)
         model = build_model(cfg, venv, job.seed, job.method)
         extra = []
         snaps = None

@@ -22,17 +22,21 @@ from multipolar_cli.training.jobs import TransferJob, check_sources, make_transf
 from multipolar_cli.zoo.store import Zoo, ZooEntry
 
 
-def eligible_pool(family: EnvFamily, target: Instance, pool: Sequence[ZooEntry]) -> list[ZooEntry]:
-    return [e for e in pool if e.meta.family == family.name and not same_dynamics(e.meta.instance.params, target.params)]
+def eligible_pool(family: EnvFamily, target: Instance, pool: Sequence[ZooEntry],
+                  mix_physics: bool = False) -> list[ZooEntry]:
+    """The family's sources under the target's physics (any, with `mix_physics`), its own instance left out."""
+    return [e for e in pool if e.meta.family == family.name
+            and (mix_physics or e.meta.instance.physics == target.physics)
+            and not same_dynamics(e.meta.instance.params, target.params, e.meta.instance.physics, target.physics)]
 
 
 def source_sets(family: EnvFamily, target: Instance, pool: Sequence[ZooEntry], k: int, n_sets: int,
-                seed: int) -> list[list[ZooEntry]]:
+                seed: int, mix_physics: bool = False) -> list[list[ZooEntry]]:
     """`n_sets` different sets of k distinct sources, drawn reproducibly from (seed, target id)."""
-    eligible = sorted(eligible_pool(family, target, pool), key=lambda e: e.meta.id)
+    eligible = sorted(eligible_pool(family, target, pool, mix_physics), key=lambda e: e.meta.id)
     if k > len(eligible):
         raise UserError(f"--k {k}: only {len(eligible)} {family.name} sources in the zoo are eligible "
-                        f"for target {target.id} (its own instance excluded)")
+                        f"for target {target.id} (its own instance excluded; {target.physics} physics)")
     if n_sets > math.comb(len(eligible), k):
         raise UserError(f"--source-sets {n_sets}: {len(eligible)} eligible sources make only "
                         f"{math.comb(len(eligible), k)} different sets of {k}")
@@ -49,14 +53,16 @@ def source_sets(family: EnvFamily, target: Instance, pool: Sequence[ZooEntry], k
 
 def plan(family: EnvFamily, targets: Sequence[Instance], methods: Sequence[str], seeds: Sequence[int],
          cfg: TrainConfig, pool: Sequence[ZooEntry], zoo: Zoo, runs: str | Path, k: int, n_sets: int,
-         sampling_seed: int = 0, instances_file: str | None = None, overwrite: bool = False) -> list[TransferJob]:
+         sampling_seed: int = 0, instances_file: str | None = None, overwrite: bool = False,
+         mix_physics: bool = False) -> list[TransferJob]:
     jobs: list[TransferJob] = []
     names: set[str] = set()
     for target in targets:
-        sets = source_sets(family, target, pool, k, n_sets, sampling_seed) if any(m != "mlp" for m in methods) else [[]]
+        sets = source_sets(family, target, pool, k, n_sets, sampling_seed, mix_physics) \
+            if any(m != "mlp" for m in methods) else [[]]
         for sources in sets:
             for method in methods:
-                check_sources(family, target, sources, method)
+                check_sources(family, target, sources, method, mix_physics=mix_physics)
                 for seed in seeds:
                     job = make_transfer_job(family, target, method, seed, cfg, sources, zoo, runs,
                                             instances_file, overwrite)

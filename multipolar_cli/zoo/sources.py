@@ -165,6 +165,7 @@ class SourceBank:
         dims = {(s.obs_dim, s.action_dim, s.output == "argmax") for s in sources}
         if len(dims) != 1:
             raise ValueError("all sources must share observation size and action space")
+        self.sources = list(sources)
         self.n_sources = len(sources)
         self.obs_dim, self.action_dim, self.discrete = next(iter(dims))
         groups: dict[tuple, list[int]] = {}

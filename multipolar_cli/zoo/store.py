@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import re
 from dataclasses import dataclass
@@ -20,39 +21,42 @@ from typing import Any, Literal
 
 import numpy as np
 from gymnasium import spaces
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 from safetensors import safe_open
 from safetensors.numpy import save_file
 
 from multipolar_cli import __version__
+from multipolar_cli.envs.base import DEFAULT_PHYSICS
 from multipolar_cli.errors import UserError
 from multipolar_cli.fileio import atomic_write
 from multipolar_cli.zoo.sources import SourceActor
 from multipolar_cli.validation import one_line
 
 FORMAT = "multipolar.source"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the content hash covers every metadata field (1 covered only the actions' fields)
 META_KEY = "multipolar"
 ID_PATTERN = r"^[a-z0-9][a-z0-9_.-]{0,127}$"
+STRICT = ConfigDict(extra="forbid", allow_inf_nan=False)  # a NaN or inf in a zoo header is refused
 
 
 class InstanceRef(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
     id: int
     params: dict[str, float]
-    key: str  # hash of family + params: the dynamics' identity, whatever file they came from
+    key: str  # hash of family + params (+ physics): the dynamics' identity, whatever file they came from
     file: str | None = None  # name of the instances file it was sampled into
+    physics: str = DEFAULT_PHYSICS
 
 
 class Architecture(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
     hidden: list[int]
     activation: Literal["tanh", "relu"]
     output: Literal["argmax", "clip", "tanh"]
 
 
 class ObsNorm(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
     enabled: bool
     clip: float = Field(gt=0)
     epsilon: float = Field(gt=0)
@@ -61,7 +65,7 @@ class ObsNorm(BaseModel):
 class SpaceSpec(BaseModel):
     """Enough of a gymnasium space to decide whether a source fits a target."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
     kind: Literal["box", "discrete"]
     shape: list[int]
     n: int | None = None
@@ -79,15 +83,28 @@ class SpaceSpec(BaseModel):
         raise UserError(f"unsupported space {space}")
 
 
+def _finite(value: Any, where: str) -> None:
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ValueError(f"{where}: {value} is not a finite number")
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _finite(v, f"{where}.{k}")
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            _finite(v, f"{where}[{i}]")
+
+
 class SourceMeta(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
     format: Literal["multipolar.source"] = FORMAT
-    format_version: Literal[1] = FORMAT_VERSION
+    format_version: Literal[2] = FORMAT_VERSION
     id: str = Field(pattern=ID_PATTERN)
     family: str
     env_id: str
     instance: InstanceRef
-    algorithm: Literal["ppo", "sac", "handmade"]  # "handmade": a controller written as an MLP, not trained
+    # how it was made: trained by this tool (ppo, sac), imported from Stable-Baselines3 (any of its
+    # algorithms), or "handmade", a controller written as an MLP
+    algorithm: Literal["ppo", "sac", "a2c", "td3", "dqn", "handmade"]
     hyperparameters: dict[str, Any]
     seed: int
     timesteps: int = Field(ge=0)  # training steps (0 for a hand-made controller)
@@ -99,7 +116,14 @@ class SourceMeta(BaseModel):
     action_space: SpaceSpec
     tool_version: str
     created: datetime
+    provenance: dict[str, Any] = Field(default_factory=dict)  # e.g. the SB3 zip or Hub commit it came from
     content_hash: str = Field(pattern=r"^sha256:[0-9a-f]{64}$")
+
+    @field_validator("hyperparameters", "provenance")
+    @classmethod
+    def _no_nan(cls, v: dict[str, Any], info) -> dict[str, Any]:
+        _finite(v, info.field_name)
+        return v
 
 
 @dataclass(frozen=True)
@@ -109,14 +133,17 @@ class ZooEntry:
     path: Path
 
 
-BEHAVIOUR = ("architecture", "obs_norm", "observation_space", "action_space")  # metadata that changes actions
+V1_FIELDS = ("architecture", "obs_norm", "observation_space", "action_space")  # what format 1 hashed
 
 
-def content_hash(tensors: dict[str, np.ndarray], meta: SourceMeta) -> str:
-    """sha256 over the arrays and every metadata field that changes the source's actions."""
+def content_hash(tensors: dict[str, np.ndarray], meta: SourceMeta | dict[str, Any], fields: Sequence[str] | None = None
+                 ) -> str:
+    """sha256 over the arrays and every metadata field but the hash itself (`fields`: only those, as
+    format 1 did): editing any of them, e.g. `final_return` or the instance's parameters, is detected."""
+    data = meta.model_dump(mode="json") if isinstance(meta, SourceMeta) else dict(meta)
+    data = {k: v for k, v in data.items() if k != "content_hash" and (fields is None or k in fields)}
     h = hashlib.sha256()
-    fields = meta.model_dump(mode="json", include=set(BEHAVIOUR))
-    h.update(json.dumps(fields, sort_keys=True).encode())
+    h.update(json.dumps(data, sort_keys=True).encode())
     for name in sorted(tensors):
         t = np.ascontiguousarray(tensors[name])
         h.update(f"{name}|{t.dtype.str}|{t.shape}|".encode())
@@ -163,6 +190,13 @@ def _read(path: Path) -> tuple[SourceMeta, dict[str, np.ndarray] | None]:
             header = f.metadata() or {}
             if META_KEY not in header:
                 raise UserError(f"zoo entry {name}: no multipolar metadata in {path}")
+            try:
+                version = json.loads(header[META_KEY]).get("format_version")
+            except (ValueError, AttributeError):
+                version = None
+            if version == 1:
+                raise UserError(f"zoo entry {name}: {path} is in format 1 (multipolar 0.1), whose hash does not "
+                                f"cover its metadata; `multipolar zoo upgrade` re-hashes files you trust")
             try:
                 meta = SourceMeta.model_validate_json(header[META_KEY])
             except ValidationError as e:
@@ -218,6 +252,61 @@ def load_source(path: str | Path, expected_id: str | None = None) -> ZooEntry:
     if (act.kind == "discrete") != (arch.output == "argmax"):
         raise UserError(f"zoo entry {meta.id}: output rule {arch.output} does not fit a {act.kind} action space")
     return ZooEntry(meta=meta, actor=actor, path=path)
+
+
+def upgrade_v1(path: str | Path) -> Path:
+    """Rewrite a format-1 zoo file as format 2 in place (atomically): its v1 hash, over the arrays and
+    the fields that change actions, must match; the rest of its metadata is taken on trust, which is
+    why only the user can ask for this (`multipolar zoo upgrade`)."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"zoo entry {path.stem}: {path} does not exist")
+    try:
+        with safe_open(str(path), framework="np") as f:
+            raw = json.loads((f.metadata() or {})[META_KEY])
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except Exception as e:  # noqa: BLE001 - any unreadable file is the same problem for the user
+        raise UserError(f"zoo entry {path.stem}: {path} is not a readable zoo file ({type(e).__name__})") from None
+    if not isinstance(raw, dict) or raw.get("format_version") != 1:
+        raise UserError(f"zoo entry {path.stem}: {path} is not in format 1")
+    if content_hash(tensors, raw, V1_FIELDS) != raw.get("content_hash"):
+        raise UserError(f"zoo entry {path.stem}: content hash mismatch, the file is corrupt")
+    meta = {**raw, "format_version": FORMAT_VERSION, "content_hash": "sha256:" + "0" * 64}
+    try:
+        validated = SourceMeta.model_validate(meta)
+    except ValidationError as e:
+        raise UserError(f"zoo entry {path.stem}: metadata fails validation: {one_line(e)}") from None
+    validated = validated.model_copy(update={"content_hash": content_hash(tensors, validated)})
+    atomic_write(path, lambda p: save_file(tensors, str(p), metadata={META_KEY: validated.model_dump_json()}))
+    load_source(path)
+    return path
+
+
+def env_spaces(family: Any, params: dict[str, float], physics: str = DEFAULT_PHYSICS) -> tuple[SpaceSpec, SpaceSpec]:
+    """The observation space (shape) and action space (with bounds) of `family` at `params`."""
+    env = family.make(params, physics)
+    try:
+        return SpaceSpec.of(env.observation_space, bounds=False), SpaceSpec.of(env.action_space, bounds=True)
+    finally:
+        env.close()
+
+
+def check_fits(family: Any, params: dict[str, float], entries: Sequence[ZooEntry],
+               physics: str = DEFAULT_PHYSICS) -> None:
+    """Refuse a source of another family, or one whose spaces are not the env's, before it acts."""
+    obs_spec, act_spec = env_spaces(family, params, physics)
+    for e in entries:
+        m = e.meta
+        if m.family != family.name:
+            raise UserError(f"source {m.id} is from env {m.family}, the target is {family.name}")
+        if m.observation_space != obs_spec:
+            raise UserError(f"source {m.id} observes {m.observation_space.shape}, the env gives {obs_spec.shape}")
+        if m.action_space != act_spec:
+            raise UserError(f"source {m.id} acts in {_space_text(m.action_space)}, the env takes {_space_text(act_spec)}")
+
+
+def _space_text(s: SpaceSpec) -> str:
+    return f"Discrete({s.n})" if s.kind == "discrete" else f"Box{tuple(s.shape)} [{s.low}, {s.high}]"
 
 
 def shipped_zoo() -> Path:
@@ -305,6 +394,7 @@ def summary(meta: SourceMeta) -> dict[str, Any]:
         "algorithm": meta.algorithm,
         "timesteps": meta.timesteps,
         "final_return": meta.final_return,
+        "physics": meta.instance.physics,
         "params": meta.instance.params,
     }
 
