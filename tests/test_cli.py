@@ -67,7 +67,7 @@ def test_shipped_zoo_is_found_from_any_directory(tmp_path):
     envs = {r["env"] for r in rows}
     assert {"cartpole", "acrobot"} <= envs
     assert sum(r["env"] == "cartpole" for r in rows) >= 8 and sum(r["env"] == "acrobot" for r in rows) >= 8
-    assert len({(r["env"], r["instance_id"]) for r in rows}) == len(rows)  # distinct instances
+    assert len({(r["env"], r["physics"], r["instance_id"]) for r in rows}) == len(rows)  # distinct instances
 
 
 def test_transfer_and_report_end_to_end(tiny_zoo, tmp_path):

@@ -103,7 +103,7 @@ def transfer(
     instances_file: Annotated[Path, typer.Option("--instances", help="Instances JSON holding the target.")],
     target: Annotated[str, typer.Option("--target", "--targets", help="Target instance id(s): 8 or 8,9 or 8-15.")],
     method: Annotated[str, typer.Option("--method", "--methods", help="mlp, rpl, multipolar, multipolar-fixed-agg, "
-                                        "multipolar-no-aux-state, a2t (comma list: each runs). "
+                                        "multipolar-no-aux-state, a2t, a2t-logits (comma list: each runs). "
                                         "mlp ignores --sources; rpl uses the first one.")] = "multipolar",
     sources: Annotated[Optional[str], typer.Option("--sources", help="Zoo ids: a,b,c,d (not for mlp).")] = None,
     timesteps: Annotated[Optional[int], typer.Option("--timesteps", help="Budget (default: the paper's).")] = None,

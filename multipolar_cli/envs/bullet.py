@@ -214,6 +214,8 @@ def ppo_preset(n_steps: int, batch_size: int, net_arch: list[int]) -> dict[str, 
         "ent_coef": 0.0,
         "vf_coef": 0.5,
         "max_grad_norm": 0.5,
+        "clip_range_vf": 0.2,  # stable-baselines 2 PPO2's default value clipping and loss (training/ppo.py)
+        "value_loss": "ppo2",
         "net_arch": net_arch,
         "activation": "tanh",
         "normalize_obs": True,

@@ -64,6 +64,10 @@ PRESET = {
     "ent_coef": 0.0,
     "vf_coef": 0.5,
     "max_grad_norm": 0.5,
+    # stable-baselines 2 PPO2, which the paper ran, clips the value function with the policy's clip range
+    # and takes the larger of the clipped and unclipped squared errors (training/ppo.py)
+    "clip_range_vf": "lin_0.2",
+    "value_loss": "ppo2",
     "net_arch": [64, 64],
     "activation": "tanh",
     "normalize_obs": False,
