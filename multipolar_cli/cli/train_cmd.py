@@ -105,7 +105,8 @@ def transfer(
     method: Annotated[str, typer.Option("--method", "--methods", help="mlp, rpl, multipolar, multipolar-fixed-agg, "
                                         "multipolar-no-aux-state, a2t, a2t-logits (comma list: each runs). "
                                         "mlp ignores --sources; rpl uses the first one.")] = "multipolar",
-    sources: Annotated[Optional[str], typer.Option("--sources", help="Zoo ids: a,b,c,d (not for mlp).")] = None,
+    sources: Annotated[Optional[str], typer.Option("--sources", help="Source references, comma-separated (not for mlp): a zoo id (cartpole-i0-s1), a .safetensors "
+                                        "path, hf:ORG/REPO[/ID][@REV], sb3:MODEL.zip, py:module:NAME, plugin:NAME.")] = None,
     timesteps: Annotated[Optional[int], typer.Option("--timesteps", help="Budget (default: the paper's).")] = None,
     seed: Annotated[str, typer.Option("--seed", "--seeds", help="Seed(s): 1 or 1,2,3.")] = "1",
     runs: Annotated[Path, typer.Option("--runs", help="Folder for run folders.")] = Path("runs"),
@@ -128,6 +129,7 @@ def transfer(
     from multipolar_cli.errors import UserError
     from multipolar_cli.fileio import check_output_dir
     from multipolar_cli.training.jobs import check_sources, make_transfer_job
+    from multipolar_cli.zoo.refs import resolve_all
     from multipolar_cli.training.runner import run_jobs
 
     methods, inst_set, family, cfg, zoo_obj = _targets_setup(method, "--method", instances_file, config, sets,
@@ -135,7 +137,7 @@ def transfer(
     source_ids = parse_names(sources, "--sources") if sources is not None else []
     if any(m != "mlp" for m in methods) and not source_ids:
         raise UserError("--sources is required for transfer methods (e.g. --sources a,b,c,d)")
-    entries = [zoo_obj.load(s) for s in source_ids]
+    entries = resolve_all(source_ids, zoo_obj, family)
     targets = [inst_set.get(t) for t in parse_ints(target, "--target")]
     seeds = parse_ints(seed, "--seed")
     plan = []
@@ -163,7 +165,8 @@ def sweep(
     timesteps: Annotated[Optional[int], typer.Option("--timesteps", help="Budget (default: the paper's).")] = None,
     runs: Annotated[Path, typer.Option("--runs", help="Folder for run folders.")] = Path("runs"),
     zoo: ZooOpt = None,
-    pool: Annotated[Optional[str], typer.Option("--pool", help="Draw sources only from these zoo ids.")] = None,
+    pool: Annotated[Optional[str], typer.Option("--pool", help="Draw sources only from these references (as "
+                                                "transfer --sources takes them); default: the zoo's entries.")] = None,
     sampling_seed: Annotated[int, typer.Option("--sampling-seed", min=0, max=2**32 - 1,
                                                help="Seed of the source-set draws.")] = 0,
     jobs: JobsOpt = 1,
@@ -186,16 +189,17 @@ def sweep(
     from multipolar_cli.fileio import check_output_dir
     from multipolar_cli.training import sweep as sweep_lib
     from multipolar_cli.training.runner import run_jobs
+    from multipolar_cli.zoo.refs import resolve_all, zoo_sources
 
     if k < 1 or source_sets < 1:
         raise UserError("--k and --source-sets must be at least 1")
     method_list, inst_set, family, cfg, zoo_obj = _targets_setup(methods, "--methods", instances_file, config, sets,
                                                                  timesteps, zoo)
     if pool is not None:
-        entries = [zoo_obj.load(i) for i in parse_names(pool, "--pool")]
+        entries = resolve_all(parse_names(pool, "--pool"), zoo_obj, family)
     else:
         problems: list[str] = []
-        entries = zoo_obj.entries(family.name, problems)
+        entries = zoo_sources(zoo_obj, zoo_obj.entries(family.name, problems))
         for p in problems:  # a file we cannot read may be of any family: say so, draw from the rest
             _warn(f"skipped {p}")
     plan = sweep_lib.plan(family, [inst_set.get(t) for t in parse_ints(targets, "--targets")], method_list,

@@ -108,7 +108,8 @@ def zoo_upgrade(
 
 @zoo_app.command("evaluate")
 def zoo_evaluate(
-    entry_ids: Annotated[str, typer.Argument(help="Zoo id(s): a or a,b,c.")],
+    entry_ids: Annotated[str, typer.Argument(help="Source reference(s): a or a,b,c (zoo ids, files, hf:, sb3:, "
+                                                  "py:, plugin:, as transfer --sources).")],
     zoo: ZooOpt = None,
     episodes: Annotated[int, typer.Option("--episodes", min=1, help="Episodes per policy.")] = 10,
     seed: Annotated[int, typer.Option("--seed", min=0, max=2**31 - 1000, help="Seed of the first episode.")] = 0,
@@ -124,16 +125,20 @@ def zoo_evaluate(
     from multipolar_cli.deploy.evaluate import compare
     from multipolar_cli.envs import get_family, instances
     from multipolar_cli.errors import UserError
+    from multipolar_cli.zoo.refs import resolve_all
     from multipolar_cli.zoo.store import Zoo, check_fits
 
     if episodes < 1:
         raise UserError("--episodes must be at least 1")
     if (instances_file is None) != (target is None):
         raise UserError("--instances and --target go together")
-    z = Zoo(zoo)
-    entries = [z.load(i) for i in parse_names(entry_ids, "zoo ids")]
     inst_set = instances.read(instances_file) if instances_file is not None else None
     inst = inst_set.get(target) if inst_set is not None else None
+    entries = resolve_all(parse_names(entry_ids, "sources"), Zoo(zoo),
+                          get_family(inst_set.family) if inst_set is not None else None)
+    for e in entries:
+        if inst is None and e.meta.instance is None:
+            raise UserError(f"source {e.meta.id} has no instance of its own: evaluate it with --instances FILE --target N")
     for e in entries:
         if inst_set is not None and inst_set.family != e.meta.family:
             raise UserError(f"source {e.meta.id} is from env {e.meta.family}, the instances are {inst_set.family}")

@@ -7,6 +7,7 @@ from collections.abc import Callable, Mapping
 import numpy as np
 
 from multipolar_cli.envs import DEFAULT_PHYSICS, EnvFamily
+from multipolar_cli.zoo.controllers import Controller
 from multipolar_cli.zoo.sources import SourceActor, SourceBank
 
 
@@ -28,9 +29,9 @@ def episode_returns(family: EnvFamily, params: Mapping[str, float], act: Callabl
     return returns
 
 
-def source_policy(actor: SourceActor) -> Callable[[np.ndarray], np.ndarray]:
+def source_policy(actor: SourceActor | Controller) -> Callable[[np.ndarray], np.ndarray]:
     bank = SourceBank([actor])
-    if actor.output == "argmax":
+    if bank.discrete:
         return lambda obs: int(bank(obs[None])[0, 0].argmax())
     return lambda obs: bank(obs[None])[0, 0]
 
@@ -43,7 +44,7 @@ def random_policy(family: EnvFamily, params: Mapping[str, float], seed: int) -> 
     return lambda obs: space.sample()
 
 
-def compare(family: EnvFamily, params: Mapping[str, float], actor: SourceActor, episodes: int = 10,
+def compare(family: EnvFamily, params: Mapping[str, float], actor: SourceActor | Controller, episodes: int = 10,
             seed: int = 0, physics: str = DEFAULT_PHYSICS) -> dict[str, dict[str, float]]:
     """Mean and std of the source's deterministic returns and of a random policy's, same episode seeds."""
     out = {}

@@ -4,8 +4,9 @@
     target = load_target("runs/cartpole-multipolar-k4-i8-s1-1234abcd")
     action = target.act(obs)              # deterministic; obs as the env returns it
 
-The policy's weights come from `policy.safetensors` (no pickle); its sources are loaded from the zoo
-by id and must match the content hashes recorded at training time.
+The policy's weights come from `policy.safetensors` (no pickle); its sources are found again from the
+references the run recorded (zoo ids in the run's zoo or `zoo`, files, pinned Hub commits, controllers)
+and must match the content hashes recorded at training time.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from multipolar_cli.envs import DEFAULT_PHYSICS, EnvFamily, get_family
 from multipolar_cli.errors import UserError
 from multipolar_cli.training.policies import MultipolarPolicy, MultipolarSACPolicy
 from multipolar_cli.zoo.sources import SourceActions, SourceBank, normalize_obs
+from multipolar_cli.zoo.refs import rebuild
 from multipolar_cli.zoo.store import Zoo
 
 
@@ -108,12 +110,8 @@ def _build(meta: dict[str, Any], tensors: dict[str, th.Tensor], zoo: str | Path 
     obs_space, act_space = env.observation_space, env.action_space
     env.close()
     if method != "mlp":
-        z = Zoo(zoo if zoo is not None else meta["zoo"])
-        entries = [z.load(s["id"]) for s in meta["sources"]]
-        for e, s in zip(entries, meta["sources"]):
-            if e.meta.content_hash != s["content_hash"]:
-                raise UserError(f"source {e.meta.id} in {z.root} is not the one this target was trained with")
-        bank = SourceBank([e.actor for e in entries])
+        sources = rebuild(meta["sources"], Zoo(zoo if zoo is not None else meta["zoo"]), family)
+        bank = SourceBank([src.actor for src in sources])
         obs_space = SourceActions.spaces(obs_space, act_space, bank)
     kwargs: dict[str, Any] = {"net_arch": list(cfg.net_arch), "activation_fn": ACTIVATIONS[cfg.activation]}
     if method != "mlp":

@@ -37,7 +37,8 @@ from multipolar_cli.envs.instances import Instance, same_dynamics
 from multipolar_cli.training.policies import MultipolarPolicy, MultipolarSACPolicy
 from multipolar_cli.training.ppo import PPO
 from multipolar_cli.zoo.sources import SourceActions, SourceActor, SourceBank
-from multipolar_cli.zoo.store import Zoo, ZooEntry, check_fits, env_spaces, save_source
+from multipolar_cli.zoo.refs import Source, rebuild
+from multipolar_cli.zoo.store import Zoo, check_fits, env_spaces, save_source
 
 # ----------------------------------------------------------------------------------------------
 # environments and models
@@ -211,7 +212,7 @@ class TransferJob:
     method: str
     seed: int
     config: dict
-    sources: list[str]  # zoo ids (empty for "mlp")
+    sources: list[str]  # source ids (empty for "mlp")
     source_hashes: list[str]
     zoo: str
     runs: str
@@ -219,6 +220,10 @@ class TransferJob:
     snapshots: int = 50  # theta_agg snapshots over training
     meta: dict = field(default_factory=dict)
     overwrite: bool = False  # retrain even if a complete run folder of this name exists
+    source_records: list[dict] = field(default_factory=list)  # zoo.refs.Source.record(): how to find each again
+    # the sources themselves (MLP data), for a worker that cannot re-resolve the references (no
+    # shared filesystem); None: resolved again from `source_records`, hashes checked
+    payload: list | None = None
 
     @property
     def label(self) -> str:
@@ -229,7 +234,7 @@ class TransferJob:
         return steps_trained(self.config)
 
 
-def check_sources(family: EnvFamily, target: Instance, entries: Sequence[ZooEntry], method: str,
+def check_sources(family: EnvFamily, target: Instance, entries: Sequence[Source], method: str,
                   allow_own: bool = False, mix_physics: bool = False) -> None:
     """Refuse sources that cannot be aggregated for this target, with the reason."""
     if method == "mlp":
@@ -242,6 +247,8 @@ def check_sources(family: EnvFamily, target: Instance, entries: Sequence[ZooEntr
     check_fits(family, target.params, entries, target.physics)
     for e in entries:
         m = e.meta
+        if m.instance is None:  # a controller: not trained on any instance
+            continue
         if not mix_physics and m.instance.physics != target.physics:
             raise UserError(f"source {m.id} was trained under {m.instance.physics} physics, the target runs "
                             f"{target.physics} physics (pass --mix-physics to use it anyway)")
@@ -250,7 +257,7 @@ def check_sources(family: EnvFamily, target: Instance, entries: Sequence[ZooEntr
                             f"(pass --allow-own-source to use it anyway)")
 
 
-def sources_for(method: str, entries: Sequence[ZooEntry]) -> list[ZooEntry]:
+def sources_for(method: str, entries: Sequence[Source]) -> list[Source]:
     """The sources a method uses: none for `mlp`, the first one for `rpl` (MULTIPOLAR, K=1), all otherwise."""
     if method == "mlp":
         return []
@@ -264,7 +271,7 @@ def run_name(family: str, method: str, k: int, instance_id: int, seed: int, fing
 
 
 def make_transfer_job(family: EnvFamily, target: Instance, method: str, seed: int, cfg: TrainConfig,
-                      entries: Sequence[ZooEntry], zoo: Zoo, runs: str | Path,
+                      entries: Sequence[Source], zoo: Zoo, runs: str | Path,
                       instances_file: str | None = None, overwrite: bool = False) -> TransferJob:
     used = sources_for(method, entries)
     ids = [e.meta.id for e in used]
@@ -279,7 +286,7 @@ def make_transfer_job(family: EnvFamily, target: Instance, method: str, seed: in
     return TransferJob(
         family=family.name, instance=target.model_dump(), method=method, seed=seed, config=config,
         sources=ids, source_hashes=hashes, zoo=str(zoo.root), runs=str(runs), name=name,
-        meta={"instances_file": instances_file}, overwrite=overwrite,
+        meta={"instances_file": instances_file}, overwrite=overwrite, source_records=[e.record() for e in used],
     )
 
 
@@ -308,7 +315,7 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
         "k": len(job.sources), "seed": job.seed, "timesteps": cfg.timesteps,
         "target": {"id": inst.id, "params": inst.params, "key": inst.key(family.name),
                    "instances_file": job.meta.get("instances_file"), "physics": inst.physics},
-        "sources": [{"id": i, "content_hash": h} for i, h in zip(job.sources, job.source_hashes)],
+        "sources": job.source_records or [{"id": i, "content_hash": h} for i, h in zip(job.sources, job.source_hashes)],
         "zoo": job.zoo, "hyperparameters": job.config, "versions": _versions(),
     }
     atomic_write_json(work / "config.json", config)
@@ -318,11 +325,8 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
     try:
         bank = None
         if job.method != "mlp":
-            zoo = Zoo(job.zoo)
-            entries = [zoo.load(i) for i in job.sources]
-            if [e.meta.content_hash for e in entries] != job.source_hashes:
-                raise UserError("a source changed in the zoo since the run was planned")
-            bank = SourceBank([e.actor for e in entries])
+            bank = SourceBank(job.payload if job.payload is not None else
+                              [s.actor for s in rebuild(config["sources"], Zoo(job.zoo), family)])
         venv = make_venv(family, inst.params, cfg, job.seed, bank, physics=inst.physics)
         model = build_model(cfg, venv, job.seed, job.method)
         extra = []

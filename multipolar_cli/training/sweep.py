@@ -19,19 +19,20 @@ from multipolar_cli.envs import EnvFamily
 from multipolar_cli.errors import UserError
 from multipolar_cli.envs.instances import Instance, same_dynamics
 from multipolar_cli.training.jobs import TransferJob, check_sources, make_transfer_job
-from multipolar_cli.zoo.store import Zoo, ZooEntry
+from multipolar_cli.zoo.refs import Source
+from multipolar_cli.zoo.store import Zoo
 
 
-def eligible_pool(family: EnvFamily, target: Instance, pool: Sequence[ZooEntry],
-                  mix_physics: bool = False) -> list[ZooEntry]:
+def eligible_pool(family: EnvFamily, target: Instance, pool: Sequence[Source],
+                  mix_physics: bool = False) -> list[Source]:
     """The family's sources under the target's physics (any, with `mix_physics`), its own instance left out."""
-    return [e for e in pool if e.meta.family == family.name
-            and (mix_physics or e.meta.instance.physics == target.physics)
-            and not same_dynamics(e.meta.instance.params, target.params, e.meta.instance.physics, target.physics)]
+    return [e for e in pool if e.meta.family == family.name and (e.meta.instance is None or (
+            (mix_physics or e.meta.instance.physics == target.physics)
+            and not same_dynamics(e.meta.instance.params, target.params, e.meta.instance.physics, target.physics)))]
 
 
-def source_sets(family: EnvFamily, target: Instance, pool: Sequence[ZooEntry], k: int, n_sets: int,
-                seed: int, mix_physics: bool = False) -> list[list[ZooEntry]]:
+def source_sets(family: EnvFamily, target: Instance, pool: Sequence[Source], k: int, n_sets: int,
+                seed: int, mix_physics: bool = False) -> list[list[Source]]:
     """`n_sets` different sets of k distinct sources, drawn reproducibly from (seed, target id)."""
     eligible = sorted(eligible_pool(family, target, pool, mix_physics), key=lambda e: e.meta.id)
     if k > len(eligible):
@@ -41,7 +42,7 @@ def source_sets(family: EnvFamily, target: Instance, pool: Sequence[ZooEntry], k
         raise UserError(f"--source-sets {n_sets}: {len(eligible)} eligible sources make only "
                         f"{math.comb(len(eligible), k)} different sets of {k}")
     rng = np.random.default_rng([seed, target.id])
-    sets: list[list[ZooEntry]] = []
+    sets: list[list[Source]] = []
     seen: set[frozenset[int]] = set()
     while len(sets) < n_sets:
         draw = rng.choice(len(eligible), size=k, replace=False)
@@ -52,7 +53,7 @@ def source_sets(family: EnvFamily, target: Instance, pool: Sequence[ZooEntry], k
 
 
 def plan(family: EnvFamily, targets: Sequence[Instance], methods: Sequence[str], seeds: Sequence[int],
-         cfg: TrainConfig, pool: Sequence[ZooEntry], zoo: Zoo, runs: str | Path, k: int, n_sets: int,
+         cfg: TrainConfig, pool: Sequence[Source], zoo: Zoo, runs: str | Path, k: int, n_sets: int,
          sampling_seed: int = 0, instances_file: str | None = None, overwrite: bool = False,
          mix_physics: bool = False) -> list[TransferJob]:
     jobs: list[TransferJob] = []

@@ -157,30 +157,44 @@ class _StackedMLP:
 
 
 class SourceBank:
-    """mu_1..mu_K as one callable: (N, obs_dim) raw observations -> A_t of shape (N, K, D)."""
+    """mu_1..mu_K as one callable: (N, obs_dim) raw observations -> A_t of shape (N, K, D).
 
-    def __init__(self, sources: Sequence[SourceActor]):
+    Sources are `SourceActor`s (MLP data, stacked per architecture into batched forwards) or
+    Python controllers (`zoo.controllers.Controller`, called once per step for all N observations).
+    """
+
+    def __init__(self, sources: Sequence):
         if not sources:
             raise ValueError("a source bank needs at least one source")
-        dims = {(s.obs_dim, s.action_dim, s.output == "argmax") for s in sources}
+        dims = {(s.obs_dim, s.action_dim, (s.output == "argmax") if isinstance(s, SourceActor) else s.discrete)
+                for s in sources}
         if len(dims) != 1:
             raise ValueError("all sources must share observation size and action space")
         self.sources = list(sources)
         self.n_sources = len(sources)
         self.obs_dim, self.action_dim, self.discrete = next(iter(dims))
         groups: dict[tuple, list[int]] = {}
+        self._controllers: list[tuple[int, object]] = []
         for k, s in enumerate(sources):
-            groups.setdefault(s.signature(), []).append(k)
+            if isinstance(s, SourceActor):
+                groups.setdefault(s.signature(), []).append(k)
+            else:
+                self._controllers.append((k, s))
         self._groups = [(np.asarray(idx), _StackedMLP([sources[k] for k in idx])) for idx in groups.values()]
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         if not (isinstance(obs, np.ndarray) and obs.ndim == 2):
             obs = np.asarray(obs).reshape(-1, self.obs_dim)
-        if len(self._groups) == 1:
+        if len(self._groups) == 1 and not self._controllers:
             return self._groups[0][1](obs)
         out = np.empty((obs.shape[0], self.n_sources, self.action_dim), dtype=np.float32)
         for idx, mlp in self._groups:
             out[:, idx, :] = mlp(obs)
+        if self._controllers:
+            view = obs.view()
+            view.flags.writeable = False  # a controller must not change what the other sources see
+            for k, controller in self._controllers:
+                out[:, k, :] = controller.actions(view)
         return out
 
 

@@ -162,24 +162,32 @@ def actor_tensors(actor: SourceActor) -> dict[str, np.ndarray]:
     return tensors
 
 
-def save_source(zoo_dir: str | Path, actor: SourceActor, meta: dict[str, Any], overwrite: bool = False) -> Path:
-    """Validate, hash and write a zoo entry atomically as `<zoo_dir>/<id>.safetensors`."""
-    tensors = actor_tensors(actor)
-    meta = {
+def complete_meta(actor: SourceActor, meta: dict[str, Any]) -> SourceMeta:
+    """The validated, hashed metadata of `actor` from the fields its maker knows (training or import):
+    architecture, normalisation, format and tool version are filled in from the actor itself."""
+    full = {
         **meta,
         "architecture": {"hidden": actor.hidden, "activation": actor.activation, "output": actor.output},
         "obs_norm": {"enabled": actor.obs_mean is not None, "clip": actor.obs_clip, "epsilon": actor.obs_epsilon},
         "tool_version": __version__,
-        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "created": meta.get("created") or datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "content_hash": "sha256:" + "0" * 64,
     }
-    validated = SourceMeta.model_validate(meta)
-    validated = validated.model_copy(update={"content_hash": content_hash(tensors, validated)})
+    try:
+        validated = SourceMeta.model_validate(full)
+    except ValidationError as e:
+        raise ValueError(f"metadata fails validation: {one_line(e)}") from None
+    return validated.model_copy(update={"content_hash": content_hash(actor_tensors(actor), validated)})
+
+
+def save_source(zoo_dir: str | Path, actor: SourceActor, meta: dict[str, Any], overwrite: bool = False) -> Path:
+    """Validate, hash and write a zoo entry atomically as `<zoo_dir>/<id>.safetensors`."""
+    validated = complete_meta(actor, meta)
     path = Path(zoo_dir) / f"{validated.id}.safetensors"
     if path.exists() and not overwrite:
         raise UserError(f"zoo entry {validated.id} already exists in {zoo_dir} (pass --overwrite to replace it)")
     header = {META_KEY: validated.model_dump_json()}
-    atomic_write(path, lambda p: save_file(tensors, str(p), metadata=header))
+    atomic_write(path, lambda p: save_file(actor_tensors(actor), str(p), metadata=header))
     return path
 
 

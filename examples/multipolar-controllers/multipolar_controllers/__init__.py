@@ -1,0 +1,1 @@
+"""Hand-written controllers, packaged as multipolar source plugins."""
