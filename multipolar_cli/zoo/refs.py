@@ -137,11 +137,11 @@ def rebuild(records: list[dict[str, Any]], zoo: Zoo, family: Any) -> list[Source
 
 
 def _resolve_hf(ref: str, zoo: Zoo, family: Any) -> list[Source]:
-    from multipolar_cli.zoo import hub
-
     m = HF_REF.fullmatch(ref)
     if m is None:
         raise UserError(f"source reference {ref!r}: expected hf:ORG/REPO[/ID][@REVISION]")
+    from multipolar_cli.zoo import hub
+
     repo, entry_id, rev = m.group("repo"), m.group("id"), m.group("rev")
     files, commit = hub.list_files(repo, rev)
     zoo_files = sorted(f for f in files if f.endswith(".safetensors") and "/" not in f)

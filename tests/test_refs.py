@@ -1,0 +1,140 @@
+"""Source references: zoo ids, files and Python controllers (py:, plugin:) in one --sources list."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from gymnasium import spaces
+
+from multipolar_cli.errors import UserError
+from multipolar_cli.zoo.controllers import Controller
+from multipolar_cli.zoo.refs import rebuild, resolve, resolve_all
+from multipolar_cli.zoo.sources import SourceBank
+from multipolar_cli.zoo.store import Zoo
+from tests.conftest import run_cli
+from tests.test_sources_zoo import random_actor
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "multipolar-controllers"
+
+
+def right_if_falling_right(obs: np.ndarray) -> np.ndarray:
+    return (obs[:, 2] > 0).astype(np.int64)
+
+
+FALLING = Controller("falling", family="cartpole", act=right_if_falling_right, observation_shape=(4,),
+                     action_space=spaces.Discrete(2))
+NOT_A_CONTROLLER = 42
+
+
+@pytest.fixture(scope="module")
+def plugin_path(tmp_path_factory) -> Path:
+    """The example controller package, installed for real (pip) into a folder of its own."""
+    target = tmp_path_factory.mktemp("plugin")
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--target",
+                    str(target), str(EXAMPLE)], check=True, capture_output=True)
+    return target
+
+
+def env_with(*paths: Path) -> dict:
+    return {"PYTHONPATH": os.pathsep.join([*map(str, paths), os.environ.get("PYTHONPATH", ""),
+                                           str(Path(__file__).resolve().parents[1])])}
+
+
+def test_bank_calls_a_controller_beside_stacked_mlps(rng):
+    mlps = [random_actor(rng) for _ in range(2)]
+    bank = SourceBank([mlps[0], FALLING, mlps[1]])
+    obs = rng.normal(size=(50, 4))
+    a = bank(obs)
+    assert a.shape == (50, 3, 2)
+    np.testing.assert_array_equal(a[:, 1], np.eye(2)[(obs[:, 2] > 0).astype(int)])
+    np.testing.assert_array_equal(a[:, [0, 2]], SourceBank(mlps)(obs))
+
+
+def test_controller_outputs_are_checked(rng):
+    bad = Controller("bad", family="cartpole", act=lambda o: np.full(len(o), 5), observation_shape=(4,),
+                     action_space=spaces.Discrete(2))
+    with pytest.raises(ValueError, match="outside"):
+        SourceBank([bad])(rng.normal(size=(3, 4)))
+    box = Controller("box", family="lunarlander", act=lambda o: np.full((len(o), 2), 7.0), observation_shape=(8,),
+                     action_space=spaces.Box(-1, 1, (2,)))
+    np.testing.assert_array_equal(SourceBank([box])(rng.normal(size=(3, 8))), np.ones((3, 1, 2)))  # clipped
+
+
+def test_py_reference_records_its_code_identity():
+    s, = resolve("py:tests.test_refs:FALLING")
+    assert s.kind == "py" and s.id == "falling" and s.meta.instance is None
+    rec = s.record()
+    assert rec["pinned"] == "py:tests.test_refs:FALLING" and len(rec["provenance"]["module_sha256"]) == 64
+    again, = rebuild([rec], Zoo(), None)
+    assert again.actor is FALLING
+    with pytest.raises(UserError, match="not the one this run was trained with"):
+        rebuild([{**rec, "content_hash": "sha256:" + "0" * 64}], Zoo(), None)
+
+
+@pytest.mark.parametrize("ref,fragment", [
+    ("py:tests.test_refs:NOT_A_CONTROLLER", "not a multipolar_cli.zoo.controllers.Controller"),
+    ("py:no_such_module_here:X", "cannot import"),
+    ("py:tests.test_refs", "expected py:package.module:NAME"),
+    ("plugin:no-such-controller", "no controller"),
+    ("ftp:x", "unknown kind"),
+    ("hf:not a repo", "expected hf:ORG/REPO"),
+    ("/no/such/file.safetensors", "does not exist"),
+])
+def test_bad_references_are_one_line_errors(ref, fragment):
+    with pytest.raises(UserError, match=fragment):
+        resolve_all([ref])
+
+
+def test_a_file_reference_is_fully_checked(tiny_zoo, tmp_path):
+    src = tiny_zoo["zoo"] / "cartpole-i1-s1.safetensors"
+    s, = resolve(str(src))
+    assert s.kind == "file" and s.id == "cartpole-i1-s1" and s.pinned == str(src.absolute())
+    bad = tmp_path / "cartpole-i1-s1.safetensors"
+    data = bytearray(src.read_bytes())
+    data[-3] ^= 0xFF  # a flipped weight bit
+    bad.write_bytes(bytes(data))
+    with pytest.raises(UserError, match="content hash mismatch"):
+        resolve(str(bad))
+
+
+def test_transfer_mixes_a_zoo_source_a_file_and_an_installed_controller_plugin(tiny_zoo, tmp_path, plugin_path):
+    env = {**os.environ, **env_with(plugin_path), "COLUMNS": "200"}
+    runs = tmp_path / "runs"
+    zoo_file = tiny_zoo["zoo"] / "cartpole-i1-s1.safetensors"
+    args = [sys.executable, "-m", "multipolar_cli", "transfer", "--instances", str(tiny_zoo["cartpole"]),
+            "--target", "5", "--sources", f"cartpole-i0-s1,{zoo_file},plugin:cartpole-pd", "--method", "multipolar",
+            "--timesteps", "256", "--set", "n_envs=2", "--set", "n_steps=64", "--set", "batch_size=64",
+            "--zoo", str(tiny_zoo["zoo"]), "--runs", str(runs)]
+    proc = subprocess.run(args, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    run = next(runs.glob("cartpole-multipolar-k3-i5-*"))
+    records = json.loads((run / "config.json").read_text())["sources"]
+    assert [r["kind"] for r in records] == ["zoo", "file", "py"]
+    assert records[2]["ref"] == "plugin:cartpole-pd" and records[2]["provenance"]["package"] == "multipolar-controllers"
+    assert records[2]["provenance"]["version"] == "0.1.0"
+    ev = subprocess.run([sys.executable, "-m", "multipolar_cli", "evaluate", str(run), "--episodes", "1"],
+                        env=env, capture_output=True, text=True, timeout=600)
+    assert ev.returncode == 0, ev.stderr
+    # without the plugin installed the run cannot be rebuilt, and says why in one line
+    gone = run_cli("evaluate", str(run), "--episodes", "1")
+    assert gone.returncode == 2 and "plugin:cartpole-pd" in gone.stderr
+    assert len(gone.stderr.strip().splitlines()) == 1
+
+
+def test_zoo_evaluate_takes_a_controller_on_a_target(tiny_zoo, plugin_path):
+    env = {**os.environ, **env_with(plugin_path), "COLUMNS": "200"}
+    proc = subprocess.run([sys.executable, "-m", "multipolar_cli", "zoo", "evaluate", "plugin:cartpole-pd",
+                           "--instances", str(tiny_zoo["cartpole"]), "--target", "4", "--episodes", "2", "--json"],
+                          env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    row, = json.loads(proc.stdout)
+    assert row["id"] == "cartpole-pd" and row["source_mean"] > row["random_mean"]
+    own = subprocess.run([sys.executable, "-m", "multipolar_cli", "zoo", "evaluate", "plugin:cartpole-pd"],
+                         env=env, capture_output=True, text=True, timeout=600)
+    assert own.returncode == 2 and "--instances" in own.stderr
