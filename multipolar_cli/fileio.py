@@ -1,11 +1,14 @@
-"""Atomic file writes: a reader never sees a half-written file."""
+"""Atomic file writes (a reader never sees a half-written file), and cleaning up after killed processes."""
 
 from __future__ import annotations
 
 import errno
 import json
 import os
+import shutil
+import socket
 import tempfile
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -60,3 +63,84 @@ def check_output_dir(path: str | os.PathLike, option: str) -> None:
         raise UserError(f"{option} {path}: {existing} is a file, not a folder")
     if not os.access(existing, os.W_OK | os.X_OK):
         raise UserError(f"{option} {path}: {existing} is not writable")
+
+
+# ----------------------------------------------------------------------------------------------
+# what a killed process leaves behind: `.partial-*` run folders and `.<name>.*.tmp` files
+
+OWNER_FILE = "owner.json"
+STALE_TMP_SECONDS = 3600  # a temp file this old is no write in progress
+
+
+def owner_record() -> dict[str, Any]:
+    return {"pid": os.getpid(), "host": socket.gethostname(), "boot": _boot_id()}
+
+
+def _boot_id() -> str | None:
+    try:
+        return Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+    except OSError:
+        return None
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
+    return True
+
+
+def owner_gone(folder: Path) -> bool:
+    """True when the process that made `folder` (its owner.json) has ended on this machine."""
+    try:
+        owner = json.loads((folder / OWNER_FILE).read_text())
+    except (OSError, ValueError):
+        return False  # made elsewhere or by an older version: only `multipolar clean` decides
+    if owner.get("host") != socket.gethostname():
+        return False
+    return owner.get("boot") != _boot_id() or not _alive(int(owner.get("pid", 0)))
+
+
+def leftovers(root: Path, failed_too: bool = True) -> list[Path]:
+    """Under `root`: `.partial-*` folders whose process ended (and, with `failed_too`, failed runs kept
+    for inspection), and temp files of interrupted atomic writes older than an hour."""
+    found: list[Path] = []
+    if not root.is_dir():
+        return found
+    now = time.time()
+    for dirpath, dirnames, filenames in os.walk(root):
+        for d in list(dirnames):
+            if ".partial-" not in d:
+                continue
+            dirnames.remove(d)  # nothing inside a partial folder is looked at on its own
+            p = Path(dirpath) / d
+            status = _status(p)
+            if "replaced" in d or owner_gone(p) or (failed_too and status == "failed"):
+                found.append(p)
+        for f in filenames:
+            p = Path(dirpath) / f
+            if f.startswith(".") and f.endswith(".tmp"):
+                try:
+                    if now - p.stat().st_mtime > STALE_TMP_SECONDS:
+                        found.append(p)
+                except OSError:
+                    pass
+    return sorted(found)
+
+
+def _status(folder: Path) -> str | None:
+    try:
+        return json.loads((folder / "status.json").read_text()).get("status")
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def remove(paths: list[Path]) -> None:
+    for p in paths:
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)

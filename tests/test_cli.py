@@ -251,7 +251,12 @@ def test_train_source_refuses_to_overwrite(tiny_zoo, tmp_path):
     before = {p: p.stat().st_mtime_ns for p in zoo.iterdir()}
     proc = run_cli("train-source", "--instances", str(tiny_zoo["cartpole"]), "--ids", "0", "--seeds", "1",
                    "--timesteps", "256", "--zoo", str(zoo))
-    assert_user_error(proc, "already exists")
+    assert_user_error(proc, "already exists in")
+    assert {p: p.stat().st_mtime_ns for p in zoo.iterdir()} == before
+    # the settings it was trained with (a rerun after a kill): kept, nothing retrained
+    same = run_cli("train-source", "--instances", str(tiny_zoo["cartpole"]), "--ids", "0", "--seeds", "1",
+                   "--timesteps", "1024", "--zoo", str(zoo), check=True)
+    assert "kept cartpole-i0-s1" in " ".join(same.stderr.split())
     assert {p: p.stat().st_mtime_ns for p in zoo.iterdir()} == before
     assert_user_error(run_cli("train-source", "--instances", str(tiny_zoo["cartpole"]), "--ids", "99",
                               "--zoo", str(zoo)), "no instance 99")

@@ -6,6 +6,7 @@ One module per stage registers its commands on the shared typer app (`common.app
 from __future__ import annotations
 
 import os
+import signal
 import sys
 
 from typer import Abort
@@ -22,8 +23,19 @@ from multipolar_cli.cli import envs_cmd, zoo_cmd, train_cmd, report_cmd, deploy_
 from multipolar_cli.cli.common import _early_ci, app, err
 
 
+_signal: list[int] = []  # the terminating signal received, if any
+
+
+def _on_sigterm(signum: int, frame: object) -> None:
+    """SIGTERM is handled like Ctrl-C: unfinished runs removed, finished ones kept."""
+    _signal.append(signum)
+    raise KeyboardInterrupt
+
+
 def main() -> None:
     from multipolar_cli.errors import UserError
+
+    signal.signal(signal.SIGTERM, _on_sigterm)
 
     if sys.argv[1:2] == ["report"]:
         # report's wall time is mostly its CI process importing scipy.stats: start it before typer
@@ -53,11 +65,12 @@ def main() -> None:
         err.print(f"error: {e.strerror or e}{where}", markup=False, highlight=False, soft_wrap=True)
         sys.exit(2)
     except (Abort, KeyboardInterrupt):
-        err.print("aborted", markup=False)
-        sys.exit(130)
+        rc = 130
     finally:
         while _early_ci:
             _early_ci.pop().close()
-    if rc == 130:  # typer turns Ctrl-C into exit code 130
-        err.print("interrupted (unfinished runs were removed; finished ones are kept)", markup=False)
+    if rc == 130:  # Ctrl-C (typer may return it as an exit code) or SIGTERM
+        err.print(f"{'terminated' if _signal else 'interrupted'} (unfinished runs were removed; finished ones are "
+                  f"kept)", markup=False)
+        sys.exit(128 + _signal[0] if _signal else 130)
     sys.exit(rc if isinstance(rc, int) else 0)

@@ -33,11 +33,12 @@ out = Console(width=None if sys.stdout.isatty() or "COLUMNS" in os.environ else 
 err = Console(stderr=True)  # progress and messages go to stderr
 
 MAX_SEED = 2**32 - 1  # numpy's and SB3's seed range
+MAX_LIST = 100_000  # ids, seeds or budgets in one list: more is a typo, not a study
 ZooOpt = Annotated[Optional[Path], typer.Option("--zoo", help="Zoo folder (default: the shipped zoo).")]
 SetOpt = Annotated[list[str], typer.Option("--set", help="Override a hyperparameter: key=value (repeatable).")]
 ConfigOpt = Annotated[Optional[Path], typer.Option("--config", help="YAML file of hyperparameter overrides.")]
-JobsOpt = Annotated[int, typer.Option("-j", "--jobs", min=1, help="Runs in parallel (one process each).")]
-ThreadsOpt = Annotated[int, typer.Option("--threads", min=1, help="Torch and BLAS threads per run.")]
+JobsOpt = Annotated[int, typer.Option("-j", "--jobs", min=1, max=256, help="Runs in parallel (one process each).")]
+ThreadsOpt = Annotated[int, typer.Option("--threads", min=1, max=256, help="Torch and BLAS threads per run.")]
 OverwriteRunsOpt = Annotated[bool, typer.Option("--overwrite", help="Retrain runs whose folder is already complete.")]
 
 
@@ -56,7 +57,10 @@ def parse_ints(text: str, what: str, ranges: bool = True) -> list[int]:
             raise UserError(f"{what}: {p!r} is not a non-negative integer" + (" or a range like 0-7" if ranges else
                                                                              f" (expected e.g. {example})"))
         lo = int(m.group(1))
-        values.extend(range(lo, int(m.group(2) or lo) + 1))
+        hi = int(m.group(2) or lo)
+        if hi - lo + 1 + len(values) > MAX_LIST:
+            raise UserError(f"{what}: {text!r} names more than {MAX_LIST:,} values")
+        values.extend(range(lo, hi + 1))
     if max(values) > MAX_SEED:
         raise UserError(f"{what}: {max(values)} is too large (at most {MAX_SEED})")
     return list(dict.fromkeys(values))  # a repeated id or seed would train the same run twice

@@ -18,7 +18,7 @@ from multipolar_cli.cli.common import (
 @app.command("evaluate")
 def evaluate(
     run_dirs: Annotated[list[Path], typer.Argument(help="Finished run folders.")],
-    episodes: Annotated[int, typer.Option("--episodes", min=1, help="Episodes per run.")] = 10,
+    episodes: Annotated[int, typer.Option("--episodes", min=1, max=10_000, help="Episodes per run.")] = 10,
     seed: Annotated[int, typer.Option("--seed", min=0, max=2**31 - 1000, help="Seed of the first episode.")] = 0,
     zoo: Annotated[Optional[Path], typer.Option("--zoo", help="Zoo holding the sources (default: the "
                                                 "one the run was trained with).")] = None,

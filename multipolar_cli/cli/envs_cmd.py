@@ -49,7 +49,7 @@ def envs_cmd(as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")
 @app.command("sample-envs")
 def sample_envs(
     env: Annotated[str, typer.Argument(help="Environment family, e.g. cartpole (see `multipolar envs`).")],
-    n: Annotated[int, typer.Option("-n", help="Number of instances.")],
+    n: Annotated[int, typer.Option("-n", help="Number of instances (at most 100,000).")],
     output: Annotated[Path, typer.Option("-o", "--output", help="JSON file to write.")],
     seed: Annotated[int, typer.Option("--seed", min=0, max=2**32 - 1, help="Sampling seed: same seed, same file.")] = 0,
     ranges: Annotated[list[str], typer.Option("--range", help="Override a range: name=low:high (repeatable).")] = [],

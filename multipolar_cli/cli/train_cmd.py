@@ -48,7 +48,7 @@ def train_source(
     from multipolar_cli.errors import UserError
     from multipolar_cli.fileio import check_output_dir
     from multipolar_cli.training.config import resolve
-    from multipolar_cli.training.jobs import SourceJob, source_id
+    from multipolar_cli.training.jobs import SourceJob, same_training, source_id
     from multipolar_cli.training.runner import run_jobs
     from multipolar_cli.zoo.store import Zoo
 
@@ -57,16 +57,23 @@ def train_source(
     cfg = resolve(family, _overrides(config, sets), timesteps)
     zoo_obj = Zoo(zoo)
     check_output_dir(zoo_obj.root, "--zoo")
-    plan = []
+    plan, kept = [], []
     for i in parse_ints(ids, "--ids"):
         inst = inst_set.get(i)
         for s in parse_ints(seeds, "--seeds"):
             entry = source_id(family.name, i, s, inst.physics)
             if zoo_obj.path(entry).exists() and not overwrite:
-                raise UserError(f"zoo entry {entry} already exists in {zoo_obj.root} (pass --overwrite to replace it)")
+                # a rerun (e.g. after a kill) keeps what is already trained with these settings
+                if not same_training(zoo_obj, entry, inst, s, cfg):
+                    raise UserError(f"zoo entry {entry} already exists in {zoo_obj.root} with other settings "
+                                    f"(pass --overwrite to replace it)")
+                kept.append(entry)
+                continue
             plan.append(SourceJob(family=family.name, instance=inst.model_dump(), seed=s,
                                   config=cfg.model_dump(mode="json"), zoo=str(zoo_obj.root), entry_id=entry,
                                   overwrite=overwrite, instances_file=instances_file.name))
+    for entry in kept:
+        err.print(f"[dim]kept[/dim] {entry} (already trained with these settings)", highlight=False)
     outcomes = run_jobs(plan, workers=jobs, threads=threads, console=err)
     t = Table(title=f"sources trained into {zoo_obj.root}")
     for c in ("id", "final return (last 100 episodes)"):
@@ -106,7 +113,8 @@ def transfer(
                                         "multipolar-no-aux-state, a2t, a2t-logits (comma list: each runs). "
                                         "mlp ignores --sources; rpl uses the first one.")] = "multipolar",
     sources: Annotated[Optional[str], typer.Option("--sources", help="Source references, comma-separated (not for mlp): a zoo id (cartpole-i0-s1), a .safetensors "
-                                        "path, hf:ORG/REPO[/ID][@REV], sb3:MODEL.zip, py:module:NAME, plugin:NAME.")] = None,
+                                        "path, hf:ORG/REPO or hf:ORG/REPO/ID (optionally @REVISION), sb3:MODEL.zip, py:module:NAME, "
+                                        "plugin:NAME.")] = None,
     timesteps: Annotated[Optional[int], typer.Option("--timesteps", help="Budget (default: the paper's).")] = None,
     seed: Annotated[str, typer.Option("--seed", "--seeds", help="Seed(s): 1 or 1,2,3.")] = "1",
     runs: Annotated[Path, typer.Option("--runs", help="Folder for run folders.")] = Path("runs"),
@@ -148,9 +156,45 @@ def transfer(
                 plan.append(make_transfer_job(family, t, m, s, cfg, entries, zoo_obj, runs, str(instances_file),
                                               overwrite))
     check_output_dir(runs, "--runs")
+    _clean_debris(runs)
     outcomes = run_jobs(plan, workers=jobs, threads=threads, console=err)
     _print_runs(outcomes, cfg.timesteps)
     _finish(outcomes)
+
+
+def _clean_debris(runs: Path) -> None:
+    """Unfinished run folders of processes that were killed: removed before new runs start."""
+    from multipolar_cli.fileio import leftovers, remove
+
+    debris = leftovers(runs, failed_too=False)
+    if debris:
+        remove(debris)
+        err.print(f"removed {len(debris)} unfinished run folder(s) left by killed processes", highlight=False)
+
+
+@app.command("clean")
+def clean(
+    folders: Annotated[list[Path], typer.Argument(help="Runs or zoo folders to clean.")],
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Only list what would be removed.")] = False,
+    keep_failed: Annotated[bool, typer.Option("--keep-failed", help="Keep failed runs' folders.")] = False,
+) -> None:
+    """Remove what interrupted work left: unfinished `.partial-*` run folders of ended processes,
+    failed runs kept for inspection, and temp files of interrupted writes (older than an hour).
+
+    Example: multipolar clean runs zoo --dry-run
+    """
+    from multipolar_cli.errors import UserError
+    from multipolar_cli.fileio import leftovers, remove
+
+    for f in folders:
+        if not f.is_dir():
+            raise UserError(f"{f} is not a folder")
+    found = [p for f in folders for p in leftovers(f, failed_too=not keep_failed)]
+    for p in found:
+        print(p)
+    if not dry_run:
+        remove(found)
+    err.print(f"{'would remove' if dry_run else 'removed'} {len(found)} leftover(s)", highlight=False)
 
 
 @app.command("sweep")
@@ -159,8 +203,9 @@ def sweep(
     targets: Annotated[str, typer.Option("--targets", "--target", help="Target instance ids: 8-15.")],
     methods: Annotated[str, typer.Option("--methods", "--method", help="Comma list, e.g. mlp,rpl,a2t,multipolar.")]
     = "mlp,rpl,a2t,multipolar",
-    k: Annotated[int, typer.Option("--k", help="Sources per set (K).")] = 4,
-    source_sets: Annotated[int, typer.Option("--source-sets", help="Random source sets per target.")] = 3,
+    k: Annotated[int, typer.Option("--k", min=1, max=1024, help="Sources per set (K).")] = 4,
+    source_sets: Annotated[int, typer.Option("--source-sets", min=1, max=1000,
+                                             help="Random source sets per target.")] = 3,
     seeds: Annotated[str, typer.Option("--seeds", "--seed", help="Training seeds: 1,2,3.")] = "1,2,3",
     timesteps: Annotated[Optional[int], typer.Option("--timesteps", help="Budget (default: the paper's).")] = None,
     runs: Annotated[Path, typer.Option("--runs", help="Folder for run folders.")] = Path("runs"),
@@ -210,6 +255,7 @@ def sweep(
             print(f"{job.name}\t{','.join(job.sources) or '-'}")
         return
     check_output_dir(runs, "--runs")
+    _clean_debris(runs)
     outcomes = run_jobs(plan, workers=jobs, threads=threads, console=err)
     _print_runs(outcomes, cfg.timesteps)
     _finish(outcomes)

@@ -111,7 +111,7 @@ def zoo_evaluate(
     entry_ids: Annotated[str, typer.Argument(help="Source reference(s): a or a,b,c (zoo ids, files, hf:, sb3:, "
                                                   "py:, plugin:, as transfer --sources).")],
     zoo: ZooOpt = None,
-    episodes: Annotated[int, typer.Option("--episodes", min=1, help="Episodes per policy.")] = 10,
+    episodes: Annotated[int, typer.Option("--episodes", min=1, max=10_000, help="Episodes per policy.")] = 10,
     seed: Annotated[int, typer.Option("--seed", min=0, max=2**31 - 1000, help="Seed of the first episode.")] = 0,
     instances_file: Annotated[Optional[Path], typer.Option("--instances", help="Evaluate on this file's --target "
                                                            "instead of the source's own instance.")] = None,

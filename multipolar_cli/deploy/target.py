@@ -29,7 +29,7 @@ from multipolar_cli.errors import UserError
 from multipolar_cli.training.policies import MultipolarPolicy, MultipolarSACPolicy
 from multipolar_cli.zoo.sources import SourceActions, SourceBank, normalize_obs
 from multipolar_cli.zoo.refs import rebuild
-from multipolar_cli.zoo.store import Zoo
+from multipolar_cli.zoo.store import Zoo, tensors_hash
 
 
 @dataclass
@@ -92,8 +92,16 @@ def load_target(run_dir: str | Path, zoo: str | Path | None = None) -> Target:
             tensors = {k: f.get_tensor(k) for k in f.keys()}
     except Exception as e:  # noqa: BLE001 - any unreadable file is the same user-facing problem
         raise UserError(f"{path} is not a readable target policy ({str(e).splitlines()[0] if str(e) else e})") from None
-    if meta.get("format") != "multipolar.target":
+    if not isinstance(meta, dict) or meta.get("format") != "multipolar.target":
         raise UserError(f"{path} is not a multipolar target policy")
+    if meta.get("format_version") != 2:
+        raise UserError(f"{path} is a target policy of format {meta.get('format_version')} (multipolar 0.1), "
+                        f"whose content is not hashed: train it again with this version")
+    if tensors_hash(tensors, meta) != meta.get("content_hash"):
+        raise UserError(f"{path}: content hash mismatch, the file was changed or is corrupt")
+    bad = [k for k, t in tensors.items() if not bool(th.isfinite(t).all())]
+    if bad:
+        raise UserError(f"{path}: {bad[0]} holds NaN or infinite values")
     try:
         return _build(meta, tensors, zoo)
     except (KeyError, TypeError, ValueError, RuntimeError) as e:  # a tampered or foreign file

@@ -21,17 +21,23 @@ from multipolar_cli.validation import one_line
 
 FORMAT = "multipolar.instances"
 FORMAT_VERSION = 1
+MAX_INSTANCES = 100_000
+MAX_FILE_BYTES = 64 << 20
+
+
+# strict: `true` is not 1.0 and "1.5" is not a number; NaN and infinities are refused
+STRICT = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 
 
 class Range(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
     low: float
     high: float
 
 
 class Instance(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    id: int
+    model_config = STRICT
+    id: int = Field(ge=0)
     params: dict[str, float]
     physics: str = DEFAULT_PHYSICS  # set from its file's `physics`; not written per instance
 
@@ -44,14 +50,14 @@ class Instance(BaseModel):
 
 
 class InstanceSet(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
     format: Literal["multipolar.instances"] = FORMAT
     version: Literal[1] = FORMAT_VERSION
     family: str
     physics: str = DEFAULT_PHYSICS  # how the parameters reach the simulator (`multipolar envs` lists them)
-    seed: int
+    seed: int = Field(ge=0, le=2**32 - 1)
     ranges: dict[str, Range]
-    instances: list[Instance] = Field(min_length=1)
+    instances: list[Instance] = Field(min_length=1, max_length=MAX_INSTANCES)
     tool_version: str = __version__
 
     @model_validator(mode="after")
@@ -101,6 +107,8 @@ def sample(family_name: str, n: int, seed: int, overrides: Sequence[str] = (),
     family.check_physics(physics)
     if n <= 0:
         raise UserError(f"-n must be a positive number of instances, got {n}")
+    if n > MAX_INSTANCES:
+        raise UserError(f"-n {n}: at most {MAX_INSTANCES:,} instances in one file")
     ranges = family.default_ranges()
     for text in overrides:
         name, low, high = parse_range(text)
@@ -140,6 +148,8 @@ def read(path: str | Path) -> InstanceSet:
     path = Path(path)
     if not path.is_file():
         raise UserError(f"instances file {path} does not exist")
+    if path.stat().st_size > MAX_FILE_BYTES:
+        raise UserError(f"instances file {path} is larger than {MAX_FILE_BYTES >> 20} MB")
     try:
         return InstanceSet.model_validate_json(path.read_bytes())
     except ValidationError as e:

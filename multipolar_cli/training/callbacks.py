@@ -1,4 +1,5 @@
-"""SB3 callbacks: training-episode log (the paper's metric), progress reports, theta_agg snapshots."""
+"""SB3 callbacks: training-episode log (the paper's metric), progress reports, theta_agg snapshots, and the
+stop for a run that diverges."""
 
 from __future__ import annotations
 
@@ -92,3 +93,40 @@ class Snapshots(BaseCallback):
     def _on_training_end(self) -> None:
         if self.timesteps[-1] != self.num_timesteps:
             self._take()
+
+
+class Diverged(RuntimeError):
+    """Training produced NaN or infinite weights: the run has no policy and no score."""
+
+
+def nonfinite_parameters(module) -> list[str]:
+    import torch as th
+
+    return [name for name, p in module.named_parameters() if not bool(th.isfinite(p).all())]
+
+
+class FiniteWeights(BaseCallback):
+    """Stops a run whose weights turned NaN or infinite (a learning rate too high, say), at the first
+    check after it happens: after every PPO update (rollout start), every `every` steps for SAC."""
+
+    def __init__(self, every: int = 1000) -> None:
+        super().__init__()
+        self.every, self._next = every, every
+
+    def _check(self) -> None:
+        bad = nonfinite_parameters(self.model.policy)
+        if bad:
+            raise Diverged(f"diverged after {self.num_timesteps:,} steps: NaN or infinite weights in "
+                           f"{bad[0]}{f' and {len(bad) - 1} more' if len(bad) > 1 else ''}")
+
+    def _on_rollout_start(self) -> None:
+        self._check()
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self._next:
+            self._next += self.every
+            self._check()
+        return True
+
+    def _on_training_end(self) -> None:
+        self._check()

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
+import os
 import platform
 import shutil
 import time
@@ -27,18 +29,19 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 from torch import nn
 
 from multipolar_cli import __version__
-from multipolar_cli.training.callbacks import EpisodeLog, Progress, ProgressFn, Snapshots
+from multipolar_cli.training.callbacks import (Diverged, EpisodeLog, FiniteWeights, Progress, ProgressFn, Snapshots,
+                                               nonfinite_parameters)
 from multipolar_cli.training.config import ACTIVATIONS, TrainConfig, resolve
 from multipolar_cli.envs import DEFAULT_PHYSICS, EnvFamily, get_family
 from multipolar_cli.errors import UserError
-from multipolar_cli.fileio import atomic_write, atomic_write_json, atomic_write_text
+from multipolar_cli.fileio import OWNER_FILE, atomic_write, atomic_write_json, atomic_write_text, owner_record
 from multipolar_cli.training.heads import theta_agg
 from multipolar_cli.envs.instances import Instance, same_dynamics
 from multipolar_cli.training.policies import MultipolarPolicy, MultipolarSACPolicy
 from multipolar_cli.training.ppo import PPO
 from multipolar_cli.zoo.sources import SourceActions, SourceActor, SourceBank
 from multipolar_cli.zoo.refs import Source, rebuild
-from multipolar_cli.zoo.store import Zoo, check_fits, env_spaces, save_source
+from multipolar_cli.zoo.store import Zoo, check_fits, env_spaces, save_source, tensors_hash
 
 # ----------------------------------------------------------------------------------------------
 # environments and models
@@ -124,8 +127,20 @@ def deterministic_actor(model: BaseAlgorithm, cfg: TrainConfig) -> SourceActor:
 
 
 def _learn(model: BaseAlgorithm, timesteps: int, report: ProgressFn, extra: Sequence = ()) -> EpisodeLog:
+    """Train; a run whose weights turn NaN/inf, or whose policy cannot even be evaluated any more
+    (torch's distributions refuse NaN parameters), ends with `UserError("diverged ...")`."""
     episodes = EpisodeLog()
-    model.learn(total_timesteps=timesteps, callback=[episodes, Progress(report, episodes), *extra])
+    try:
+        model.learn(total_timesteps=timesteps, callback=[episodes, Progress(report, episodes), FiniteWeights(),
+                                                         *extra])
+    except Diverged as e:
+        raise UserError(f"{e} (status failed; try a smaller learning_rate)") from None
+    except ValueError as e:
+        bad = nonfinite_parameters(model.policy)
+        if not bad:
+            raise
+        raise UserError(f"diverged after {model.num_timesteps:,} steps: NaN or infinite weights in {bad[0]} "
+                        f"({str(e).splitlines()[0][:80]}; status failed; try a smaller learning_rate)") from None
     return episodes
 
 
@@ -167,6 +182,17 @@ def source_id(family: str, instance_id: int, seed: int, physics: str = DEFAULT_P
     """`cartpole-i3-s1`; under another physics than the default its name says so: `cartpole-original-i3-s1`."""
     tag = "" if physics == DEFAULT_PHYSICS else f"-{physics}"
     return f"{family}{tag}-i{instance_id}-s{seed}"
+
+
+def same_training(zoo: Zoo, entry_id: str, inst: Instance, seed: int, cfg: TrainConfig) -> bool:
+    """Whether the zoo's `entry_id` is what training `inst` with `seed` and `cfg` would make
+    (an entry that fails its integrity check is not: it must be replaced on purpose)."""
+    try:
+        m = zoo.load(entry_id).meta
+    except UserError:
+        return False
+    return (m.instance.params == inst.params and m.instance.physics == inst.physics and m.seed == seed
+            and m.hyperparameters == cfg.model_dump(mode="json"))
 
 
 def train_source(job: SourceJob, report: ProgressFn) -> dict[str, Any]:
@@ -297,18 +323,39 @@ def _versions() -> dict[str, str]:
 
 def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
     """Train one target; its run folder appears (renamed from `<name>.partial-<random>`) only when
-    complete. A failed run leaves its partial folder, status "failed", for inspection."""
-    family = get_family(job.family)
-    inst = Instance.model_validate(job.instance)
-    cfg = resolve(family, job.config)
+    complete. A failed run leaves its partial folder, status "failed", for inspection
+    (`multipolar clean` removes it)."""
     final_dir = Path(job.runs) / job.name
     done = completed_run(final_dir)
     if done is not None and not job.overwrite:  # the name covers everything that determines the run
         report(done.get("timesteps", 0), done.get("final_return"))
         return {"name": job.name, "path": str(final_dir), "final_return": done.get("final_return"), "skipped": True}
     # a folder of its own: two processes given the same run never write into each other's files
-    work = Path(job.runs) / f"{job.name}.partial-{uuid.uuid4().hex[:8]}"
+    work = new_partial(Path(job.runs), job.name)
+    try:
+        status = train_into(job, work, report)
+    except KeyboardInterrupt:  # the user stopped it: nothing to inspect, nothing left behind
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    kept = not install_run(work, final_dir, job.overwrite)
+    return {"name": job.name, "path": str(final_dir), "final_return": status["final_return"], "skipped": kept}
+
+
+def new_partial(runs: Path, name: str) -> Path:
+    """`<runs>/<name>.partial-<random>`, with the owning process recorded, so that one left behind by a
+    killed process can be told from one still being written (`fileio.clean_partials`)."""
+    work = runs / f"{name}.partial-{uuid.uuid4().hex[:8]}"
     work.mkdir(parents=True)
+    atomic_write_json(work / OWNER_FILE, owner_record())
+    return work
+
+
+def train_into(job: TransferJob, work: Path, report: ProgressFn) -> dict[str, Any]:
+    """Train the job's target with `work` as its run folder: config.json, episodes, theta_agg.json,
+    policy.safetensors, and status.json last ("done"; "failed" with the reason if anything raises)."""
+    family = get_family(job.family)
+    inst = Instance.model_validate(job.instance)
+    cfg = resolve(family, job.config)
     started = datetime.now(timezone.utc).isoformat(timespec="seconds")
     config = {
         "name": job.name, "env": family.name, "env_id": family.env_id, "method": job.method,
@@ -318,6 +365,8 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
         "sources": job.source_records or [{"id": i, "content_hash": h} for i, h in zip(job.sources, job.source_hashes)],
         "zoo": job.zoo, "hyperparameters": job.config, "versions": _versions(),
     }
+    if job.meta.get("design"):
+        config["design"] = job.meta["design"]
     atomic_write_json(work / "config.json", config)
     atomic_write_json(work / "status.json", {"status": "running", "started": started})
     t0 = time.monotonic()
@@ -346,8 +395,8 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
                   "wall_seconds": round(time.monotonic() - t0, 2),
                   "final_return": episodes.recent_mean(100)}
         atomic_write_json(work / "status.json", status)
-    except KeyboardInterrupt:  # the user stopped it: nothing to inspect, nothing left behind
-        shutil.rmtree(work, ignore_errors=True)
+        return status
+    except KeyboardInterrupt:
         raise
     except BaseException as e:
         atomic_write_json(work / "status.json", {"status": "failed", "started": started, "error": str(e)})
@@ -355,14 +404,38 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
     finally:
         if venv is not None:
             venv.close()
+
+
+def install_run(work: Path, final_dir: Path, overwrite: bool = False) -> bool:
+    """Rename the finished `work` folder to `final_dir`; False if a complete run is kept there instead.
+
+    Replacing (`overwrite`) first renames the old folder away to a `.partial-` name: a kill at any
+    moment leaves either the old complete run, no run, or the new complete run under `final_dir`,
+    never a folder that says "done" with files missing; the leftover is removed here or by
+    `multipolar clean`. Two processes finishing the same run at once: the first rename wins and the
+    other keeps it (rename onto a non-empty folder fails atomically).
+    """
+    old = None
     if final_dir.exists():
-        if job.overwrite or completed_run(final_dir) is None:
-            shutil.rmtree(final_dir)
-        else:  # the same run finished meanwhile in another process: keep the first complete one
-            shutil.rmtree(work)
-            return {"name": job.name, "path": str(final_dir), "final_return": status["final_return"]}
-    work.rename(final_dir)
-    return {"name": job.name, "path": str(final_dir), "final_return": status["final_return"]}
+        if completed_run(final_dir) is not None and not overwrite:
+            shutil.rmtree(work, ignore_errors=True)  # the same run finished meanwhile in another process
+            return False
+        old = final_dir.with_name(f"{final_dir.name}.partial-replaced-{uuid.uuid4().hex[:8]}")
+        try:
+            os.rename(final_dir, old)
+        except FileNotFoundError:  # another process moved it first
+            old = None
+    try:
+        os.rename(work, final_dir)
+    except OSError as e:
+        if e.errno not in (errno.ENOTEMPTY, errno.EEXIST):
+            raise
+        shutil.rmtree(work, ignore_errors=True)  # another process installed the same run first
+        return False
+    finally:
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    return True
 
 
 RUN_KEYS = ("name", "env", "method", "k", "seed")
@@ -405,8 +478,8 @@ def save_target_policy(path: Path, model: BaseAlgorithm, config: dict) -> None:
         tensors["obs_norm.mean"] = rms.mean.astype(np.float64)
         tensors["obs_norm.var"] = rms.var.astype(np.float64)
         obs_norm = {"clip": float(norm.clip_obs), "epsilon": float(norm.epsilon)}
-    meta = {"multipolar": json.dumps({"format": "multipolar.target", "format_version": 1, **config,
-                                      "obs_norm": obs_norm})}
+    body = {"format": "multipolar.target", "format_version": 2, **config, "obs_norm": obs_norm}
+    meta = {"multipolar": json.dumps({**body, "content_hash": tensors_hash(tensors, body)})}
     atomic_write(path, lambda p: save_file(tensors, str(p), metadata=meta))
 
 

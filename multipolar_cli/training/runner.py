@@ -5,7 +5,9 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import queue
+import signal
 import threading
+import time
 import traceback
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -63,21 +65,49 @@ def set_threads(n: int) -> None:
 
 
 _QUEUE: Any = None
+_RUNNING = False  # a worker is inside a job (SIGINT must let it remove its unfinished run folder)
 
 
 def _worker_init(q: Any, threads: int) -> None:
     global _QUEUE
     _QUEUE = q
     set_threads(threads)
+    _die_with_parent()
+    signal.signal(signal.SIGINT, _worker_sigint)
+
+
+def _worker_sigint(signum: int, frame: Any) -> None:
+    if _RUNNING:
+        raise KeyboardInterrupt
+    os._exit(130)  # idle: nothing to clean up, and no traceback from the pool's queue wait
+
+
+def _die_with_parent(poll: float = 0.5) -> None:
+    """End this worker when the process that started it is gone (kill -9 of the CLI included): its
+    unfinished run folder is left to `clean` (its owner.json names this dead process)."""
+    parent = os.getppid()
+
+    def watch() -> None:
+        while True:
+            time.sleep(poll)
+            if os.getppid() != parent:  # re-parented: the parent died
+                os._exit(1)
+
+    threading.Thread(target=watch, name="multipolar-parent-watch", daemon=True).start()
 
 
 def _worker_run(index: int, job: Any) -> dict[str, Any]:
+    global _RUNNING
     from multipolar_cli.training.jobs import execute
 
     def report(steps: int, mean_return: float | None) -> None:
         _QUEUE.put((index, steps, mean_return))
 
-    return execute(job, report)
+    _RUNNING = True
+    try:
+        return execute(job, report)
+    finally:
+        _RUNNING = False
 
 
 def _announce(console: Console, o: Outcome) -> None:
@@ -90,6 +120,22 @@ def _announce(console: Console, o: Outcome) -> None:
         r = o.result.get("final_return")
         console.print(f"[green]done[/green] {o.label}: final return {'n/a' if r is None else f'{r:.1f}'}",
                       highlight=False)
+
+
+def _interrupt(pool: ProcessPoolExecutor, grace: float = 30.0) -> None:
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    for p in procs:
+        if p.is_alive():
+            try:
+                os.kill(p.pid, signal.SIGINT)
+            except ProcessLookupError:
+                pass
+    deadline = time.monotonic() + grace
+    for p in procs:
+        p.join(max(0.0, deadline - time.monotonic()))
+        if p.is_alive():
+            p.kill()
+    pool.shutdown(wait=False, cancel_futures=True)
 
 
 def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: Console | None = None) -> list[Outcome]:
@@ -133,19 +179,25 @@ def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: C
 
             drainer = threading.Thread(target=drain, daemon=True)
             drainer.start()
+            pool = ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx,
+                                       initializer=_worker_init, initargs=(q, threads))
             try:
-                with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx,
-                                         initializer=_worker_init, initargs=(q, threads)) as pool:
-                    futures = {pool.submit(_worker_run, i, job): i for i, job in enumerate(jobs)}
-                    for fut in as_completed(futures):
-                        i = futures[fut]
-                        try:
-                            outcomes[i] = Outcome(jobs[i].label, True, fut.result())
-                        except UserError as e:
-                            outcomes[i] = Outcome(jobs[i].label, False, error=str(e))
-                        except Exception as e:  # noqa: BLE001
-                            outcomes[i] = Outcome(jobs[i].label, False, error=f"{type(e).__name__}: {e}")
-                        _announce(console, outcomes[i])
+                futures = {pool.submit(_worker_run, i, job): i for i, job in enumerate(jobs)}
+                for fut in as_completed(futures):
+                    i = futures[fut]
+                    try:
+                        outcomes[i] = Outcome(jobs[i].label, True, fut.result())
+                    except UserError as e:
+                        outcomes[i] = Outcome(jobs[i].label, False, error=str(e))
+                    except Exception as e:  # noqa: BLE001
+                        outcomes[i] = Outcome(jobs[i].label, False, error=f"{type(e).__name__}: {e}")
+                    _announce(console, outcomes[i])
+                pool.shutdown()
+            except BaseException:
+                # Ctrl-C reached the whole process group, or SIGTERM / SIGINT only this process: the
+                # workers get SIGINT, which removes their unfinished run folders, and are waited for
+                _interrupt(pool)
+                raise
             finally:
                 stop.set()
                 drainer.join()

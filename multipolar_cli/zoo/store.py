@@ -141,11 +141,16 @@ def content_hash(tensors: dict[str, np.ndarray], meta: SourceMeta | dict[str, An
     """sha256 over the arrays and every metadata field but the hash itself (`fields`: only those, as
     format 1 did): editing any of them, e.g. `final_return` or the instance's parameters, is detected."""
     data = meta.model_dump(mode="json") if isinstance(meta, SourceMeta) else dict(meta)
-    data = {k: v for k, v in data.items() if k != "content_hash" and (fields is None or k in fields)}
+    return tensors_hash(tensors, {k: v for k, v in data.items() if fields is None or k in fields})
+
+
+def tensors_hash(tensors: dict[str, Any], meta: dict[str, Any]) -> str:
+    """sha256 over a JSON header (its `content_hash` left out) and named arrays (numpy or torch)."""
     h = hashlib.sha256()
-    h.update(json.dumps(data, sort_keys=True).encode())
+    h.update(json.dumps({k: v for k, v in meta.items() if k != "content_hash"}, sort_keys=True).encode())
     for name in sorted(tensors):
-        t = np.ascontiguousarray(tensors[name])
+        t = tensors[name]
+        t = np.ascontiguousarray(t.numpy() if hasattr(t, "numpy") else t)
         h.update(f"{name}|{t.dtype.str}|{t.shape}|".encode())
         h.update(t.tobytes())
     return "sha256:" + h.hexdigest()

@@ -1,0 +1,106 @@
+"""kill -9 at random moments: stores stay consistent, report counts exactly the finished runs, a
+rerun completes the rest, and workers never outlive their parent."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tests.conftest import run_cli
+
+TINY = ["--timesteps", "256", "--set", "n_envs=2", "--set", "n_steps=64", "--set", "batch_size=64"]
+
+
+def start(args: list[str]) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    return subprocess.Popen([sys.executable, "-m", "multipolar_cli", *args], env=env, start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def gone(pgid: int, timeout: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            os.killpg(pgid, 0)
+        except ProcessLookupError:
+            return True
+        time.sleep(0.1)
+    return False
+
+
+def finished(runs: Path) -> set[str]:
+    """Run folders that say they are done, after checking they hold everything a run writes."""
+    done = set()
+    for d in runs.iterdir() if runs.is_dir() else ():
+        if ".partial" in d.name or not d.is_dir():
+            continue
+        status = json.loads((d / "status.json").read_text())
+        assert status["status"] == "done", d  # a final folder is never an unfinished one
+        for f in ("config.json", "episodes.csv", "episodes.safetensors", "policy.safetensors"):
+            assert (d / f).is_file(), f"{d.name} says done but has no {f}"
+        done.add(d.name)
+    return done
+
+
+def counted(runs: Path) -> int:
+    if not runs.is_dir():  # killed before the first run folder was made
+        return 0
+    proc = run_cli("report", str(runs), "--at", "256", "--format", "json", "--resamples", "100")
+    if proc.returncode == 2 and "no finished runs" in proc.stderr:
+        return 0
+    assert proc.returncode == 0, proc.stderr
+    return sum(r["n_runs"] for r in json.loads(proc.stdout))
+
+
+def test_sigkill_at_random_moments(tiny_zoo, tmp_path):
+    rng = np.random.default_rng(2026)
+    runs = tmp_path / "runs"
+    plan = ["transfer", "--instances", str(tiny_zoo["cartpole"]), "--target", "4,5", "--method", "mlp,multipolar",
+            "--sources", "cartpole-i0-s1,cartpole-i1-s1", "--seed", "1,2", "--zoo", str(tiny_zoo["zoo"]),
+            "--runs", str(runs), *TINY]
+    kills = 0
+    for overwrite in (False, True):
+        args = plan + (["--overwrite"] if overwrite else [])
+        for i in range(11):
+            jobs = ["-j", "2"] if i % 2 else ["-j", "1"]
+            proc = start(args + jobs)
+            time.sleep(float(rng.uniform(1.0, 9.0)))
+            parent_only = jobs == ["-j", "2"] and i % 4 == 1  # the workers must notice on their own
+            try:
+                if parent_only:
+                    os.kill(proc.pid, signal.SIGKILL)
+                else:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                kills += 1
+            except ProcessLookupError:
+                pass  # it finished first
+            proc.wait()
+            assert gone(proc.pid), "a worker outlived its killed parent"
+            done = finished(runs)
+            assert counted(runs) == len(done)
+    assert kills >= 20
+    run_cli(*plan, "-j", "2", check=True)  # the rerun completes the rest, keeping what finished
+    assert len(finished(runs)) == 8 and counted(runs) == 8
+    # a later run removes what the killed processes left behind
+    assert not [d for d in runs.iterdir() if ".partial" in d.name]
+
+
+def test_sigterm_cleans_up_like_ctrl_c(tiny_zoo, tmp_path):
+    runs = tmp_path / "runs"
+    proc = start(["transfer", "--instances", str(tiny_zoo["cartpole"]), "--target", "4,5", "--method", "mlp",
+                  "--seed", "1,2", "--runs", str(runs), "-j", "2", "--timesteps", "20000"])
+    deadline = time.monotonic() + 120
+    while not (runs.is_dir() and any(".partial" in d.name for d in runs.iterdir())):
+        assert time.monotonic() < deadline and proc.poll() is None
+        time.sleep(0.2)
+    os.kill(proc.pid, signal.SIGTERM)  # the parent alone, as a scheduler or `kill` does
+    assert proc.wait(timeout=60) == 143
+    assert gone(proc.pid)
+    assert not [d for d in runs.iterdir() if ".partial" in d.name]
