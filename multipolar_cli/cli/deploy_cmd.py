@@ -1,4 +1,4 @@
-"""`multipolar evaluate`: trained targets acting in their own instance."""
+"""`multipolar evaluate` and `multipolar export`: trained targets acting in their own instance, or as ONNX."""
 
 from __future__ import annotations
 
@@ -50,3 +50,24 @@ def evaluate(
         t.add_row(r["run"], f"{r['mean']:.1f}", f"{r['min']:.1f}", f"{r['max']:.1f}")
     out.print(t)
 
+
+
+@app.command("export")
+def export(
+    run_dir: Annotated[Path, typer.Argument(help="A finished run folder.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="The ONNX file to write.")],
+    zoo: Annotated[Optional[Path], typer.Option("--zoo", help="Zoo holding the sources (default: the "
+                                                "one the run was trained with).")] = None,
+) -> None:
+    """The whole deterministic target as one ONNX graph: raw observation in, the env's action out.
+
+    Sources (each with its own normalisation), the target's normalisation, its head and output rule in one graph.
+
+    Needs the onnx extra: pip install "multipolar\\[onnx]". Metadata: the run, its sources' content hashes.
+
+    Example: multipolar export runs/quickstart/cartpole-multipolar-k4-i8-s1-* -o policy.onnx
+    """
+    from multipolar_cli.deploy.onnx_export import describe, export as export_run
+
+    path = export_run(run_dir, output, zoo)
+    print(f"wrote {path}: {describe(path)}")

@@ -68,13 +68,21 @@ def deterministic_action(policy: BasePolicy, obs: np.ndarray | dict[str, np.ndar
     squashed mean. At batch 1 that bookkeeping is most of an action's cost (benchmarks/throughput.py)."""
     with th.no_grad():
         t = {k: th.from_numpy(v) for k, v in obs.items()} if isinstance(obs, dict) else th.from_numpy(obs)
-        if isinstance(policy, SACPolicy):
-            return policy.unscale_action(policy.actor(t, deterministic=True).numpy())
-        f = policy.action_net(policy.mlp_extractor.forward_actor(policy.extract_features(t))).numpy()
+        f = policy_forward(policy, t).numpy()
+    if isinstance(policy, SACPolicy):
+        return policy.unscale_action(f)
     space = policy.action_space
     if isinstance(space, spaces.Discrete):
         return f.argmax(axis=1)
     return np.clip(f, space.low, space.high)
+
+
+def policy_forward(policy: BasePolicy, obs: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
+    """The torch part of `deterministic_action` (also what the ONNX export traces): the logits, the
+    Gaussian mean, or SAC's squashed mean in [-1, 1], before the output rule."""
+    if isinstance(policy, SACPolicy):
+        return policy.actor(obs, deterministic=True)
+    return policy.action_net(policy.mlp_extractor.forward_actor(policy.extract_features(obs)))
 
 
 def load_target(run_dir: str | Path, zoo: str | Path | None = None) -> Target:
