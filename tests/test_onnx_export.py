@@ -209,3 +209,15 @@ def test_onnx_policy_refuses_observations_of_another_size(runs, tmp_path):
     (tmp_path / "bad.onnx").write_bytes(b"not a graph")
     with pytest.raises(UserError, match="not a loadable ONNX graph"):
         OnnxPolicy(tmp_path / "bad.onnx")
+
+
+def test_a_forward_pass_that_branches_on_values_is_refused(runs, tmp_path):
+    """Tracing would freeze a Python branch on tensor values at the example's values: refuse, write nothing."""
+    target = load_target(runs("cartpole-a2t"))
+    head = target.policy.action_net
+    forward = head.forward
+    head.forward = lambda latent: forward(latent) * (2.0 if float(latent[1].sum()) > 0 else 1.0)
+    out = tmp_path / "policy.onnx"
+    with pytest.raises(RuntimeError, match="does not trace into a fixed graph"):
+        export_target(target, out)
+    assert not out.exists()

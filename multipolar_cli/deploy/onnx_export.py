@@ -207,17 +207,25 @@ def to_onnx(target: Target) -> Any:
     obs_dim = _obs_dim(target)
     buf = io.BytesIO()
     th.onnx.register_custom_op_symbolic("aten::atanh", _atanh, OPSET)  # SAC heads (to_pre_tanh)
-    with warnings.catch_warnings():
-        # The TorchScript exporter (deprecated in torch 2.9, still shipped): it exports these graphs in
-        # ~1 s. torch.export's exporter needs onnxscript, takes ~12 s, and fails on SAC's deterministic
-        # path (SB3 builds a torch Normal, whose argument checks are data-dependent).
-        warnings.filterwarnings("ignore", "You are using the legacy TorchScript-based ONNX export")
-        warnings.filterwarnings("ignore", "The feature will be removed")  # the exporter's own internals
-        warnings.filterwarnings("ignore", category=th.jit.TracerWarning)  # SB3's distribution checks (dead code)
-        with th.no_grad():
+    # The TorchScript exporter (deprecated in torch 2.9, still shipped) exports these graphs in ~1 s;
+    # torch.export's needs onnxscript, takes ~12 s, and fails on SAC's deterministic path (SB3 builds a
+    # torch Normal, whose argument checks are data-dependent). Those checks are switched off while tracing.
+    validate = th.distributions.Distribution._validate_args
+    th.distributions.Distribution.set_default_validate_args(False)
+    try:
+        with warnings.catch_warnings(record=True) as caught, th.no_grad():
+            warnings.simplefilter("always", th.jit.TracerWarning)
+            warnings.filterwarnings("ignore", "You are using the legacy TorchScript-based ONNX export")
+            warnings.filterwarnings("ignore", "The feature will be removed")  # the exporter's own internals
             th.onnx.export(graph, (th.zeros(2, obs_dim),), buf, dynamo=False, opset_version=OPSET,
                            input_names=[INPUT], output_names=[OUTPUT],
                            dynamic_axes={INPUT: {0: "batch"}, OUTPUT: {0: "batch"}})
+    finally:
+        th.distributions.Distribution.set_default_validate_args(validate)
+    traced = [w for w in caught if issubclass(w.category, th.jit.TracerWarning)]
+    if traced:  # Python control flow on tensor values: frozen into the graph at the example's values
+        raise RuntimeError(f"the target's forward pass does not trace into a fixed graph ({traced[0].filename}:"
+                           f"{traced[0].lineno}: {str(traced[0].message).splitlines()[0]})")
     model = onnx.load_from_string(buf.getvalue())
     model.producer_name, model.producer_version = "multipolar", __version__
     model.doc_string = (f"multipolar target {target.config.get('name', '')}: raw observation -> deterministic "
@@ -249,7 +257,7 @@ def export_target(target: Target, path: str | Path) -> Path:
 def export(run_dir: str | Path, path: str | Path, zoo: str | Path | None = None) -> Path:
     """Load the trained target in `run_dir` (its sources from `zoo`, checked against their recorded
     hashes) and write it as one ONNX graph to `path`."""
-    _require("onnx")  # before the minutes-long parts fail on a missing package
+    _require("onnx")  # before loading the target
     return export_target(load_target(run_dir, zoo), path)
 
 
