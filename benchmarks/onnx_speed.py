@@ -9,7 +9,8 @@ a few hundred steps (speed does not depend on skill), then exported with `multip
 Both sides use one thread (torch and BLAS for `Target.act`, `intra_op_num_threads = 1` for
 onnxruntime) on the same raw observations from `probe_observations`. The two alternate within every
 repetition, the order switching each time; the ratio (ONNX / Target.act) is taken within a repetition,
-then the median and range over repetitions.
+then the median and range over repetitions. Rates are given per wall second and per CPU second of
+this process: on a shared, busy host the second is the steadier measure of the code's own cost.
 """
 
 from __future__ import annotations
@@ -48,14 +49,15 @@ def make_target(env: str, work: Path) -> tuple[str, Path]:
     return run, export(run, work / f"{env}.onnx")
 
 
-def rate(act, obs, seconds: float) -> float:
-    """Actions per second of `act` on the batch `obs`, over about `seconds` (after one warm-up call)."""
+def rate(act, obs, seconds: float) -> tuple[float, float]:
+    """Actions per wall second and per CPU second of this process (which other processes on a shared
+    host do not take away) of `act` on the batch `obs`, over about `seconds` after one warm-up call."""
     act(obs)
-    n, t0 = 0, time.perf_counter()
+    n, t0, c0 = 0, time.perf_counter(), time.process_time()
     while (elapsed := time.perf_counter() - t0) < seconds:
         act(obs)
         n += 1
-    return n * len(obs) / elapsed
+    return n * len(obs) / elapsed, n * len(obs) / (time.process_time() - c0)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -74,25 +76,32 @@ def main(argv: list[str] | None = None) -> int:
             for batch in (1, 1024):
                 obs = probe_observations(target, max(batch, 2), seed=0)[:batch]
                 sides = {"target.act": target.act, "onnxruntime": graph.act}
-                speeds: dict[str, list[float]] = {s: [] for s in sides}
+                wall: dict[str, list[float]] = {s: [] for s in sides}
+                cpu: dict[str, list[float]] = {s: [] for s in sides}
                 for rep in range(args.reps):
                     for s in (list(sides) if rep % 2 == 0 else list(sides)[::-1]):
-                        speeds[s].append(rate(sides[s], obs, args.seconds))
-                    print(f"{env} batch {batch} rep {rep}: " + ", ".join(f"{s} {v[-1]:,.0f}" for s, v in
-                                                                       speeds.items()), file=sys.stderr)
-                ratios = [o / t for o, t in zip(speeds["onnxruntime"], speeds["target.act"])]
-                rows.append({"env": env, "K": 4, "batch": batch,
-                             "target_act": statistics.median(speeds["target.act"]),
-                             "onnxruntime": statistics.median(speeds["onnxruntime"]),
-                             "ratio": statistics.median(ratios), "ratio_min": min(ratios), "ratio_max": max(ratios),
-                             "runs": {s: [round(x) for x in v] for s, v in speeds.items()}})
-    print(f"\nactions/s, one thread, median of {args.reps} repetitions; ratio = onnxruntime / Target.act within a "
-          "repetition (median, range)")
-    print("| env | K | batch | Target.act | onnxruntime | ratio (range) |")
-    print("|---|---|---|---|---|---|")
-    for r in rows:
-        print(f"| {r['env']} | {r['K']} | {r['batch']} | {r['target_act']:,.0f} | {r['onnxruntime']:,.0f} | "
-              f"{r['ratio']:.2f} ({r['ratio_min']:.2f}-{r['ratio_max']:.2f}) |")
+                        w, c = rate(sides[s], obs, args.seconds)
+                        wall[s].append(w)
+                        cpu[s].append(c)
+                    print(f"{env} batch {batch} rep {rep}: " + ", ".join(f"{s} {wall[s][-1]:,.0f}/s ({cpu[s][-1]:,.0f}"
+                                                                       "/CPU s)" for s in sides), file=sys.stderr)
+                row = {"env": env, "K": 4, "batch": batch}
+                for clock, speeds in (("wall", wall), ("cpu", cpu)):
+                    ratios = [o / t for o, t in zip(speeds["onnxruntime"], speeds["target.act"])]
+                    row[clock] = {"target_act": statistics.median(speeds["target.act"]),
+                                  "onnxruntime": statistics.median(speeds["onnxruntime"]),
+                                  "ratio": statistics.median(ratios), "ratio_min": min(ratios),
+                                  "ratio_max": max(ratios), "runs": {s: [round(x) for x in v] for s, v in speeds.items()}}
+                rows.append(row)
+    for clock, what in (("wall", "actions per wall second"), ("cpu", "actions per CPU second of the process")):
+        print(f"\n{what}, one thread, median of {args.reps} repetitions; ratio = onnxruntime / Target.act "
+              "within a repetition (median, range)")
+        print("| env | K | batch | Target.act | onnxruntime | ratio (range) |")
+        print("|---|---|---|---|---|---|")
+        for row in rows:
+            r = row[clock]
+            print(f"| {row['env']} | {row['K']} | {row['batch']} | {r['target_act']:,.0f} | {r['onnxruntime']:,.0f} | "
+                  f"{r['ratio']:.2f} ({r['ratio_min']:.2f}-{r['ratio_max']:.2f}) |")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2) + "\n")
     return 0
