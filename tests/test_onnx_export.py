@@ -32,9 +32,10 @@ PPO_TINY = {"n_envs": 2, "n_steps": 32, "batch_size": 64}
 # name: (env, method, sources, overrides, steps)
 CASES = {
     # tiny_zoo's trained sources with a hand-made linear rule (no hidden layer) among them: two stacked
-    # groups, put back into source order inside the graph
-    "cartpole-multipolar": ("cartpole", "multipolar", ["cartpole-i0-s1", "linear", "cartpole-i1-s1", "cartpole-i2-s1"],
-                            PPO_TINY, 256),
+    # groups, put back into source order inside the graph; one source of the first group has its own
+    # observation statistics, the others none
+    "cartpole-multipolar": ("cartpole", "multipolar", ["cartpole-i0-s1", "linear", "cartpole-i1-s1", "cartpole-normed",
+                                                       "cartpole-i2-s1"], PPO_TINY, 256),
     "cartpole-a2t": ("cartpole", "a2t", ["cartpole-i0-s1", "cartpole-i1-s1", "cartpole-i2-s1", "cartpole-i3-s1"],
                      PPO_TINY, 256),
     # the source's and the target's own VecNormalize statistics
@@ -66,6 +67,7 @@ def zoo(tiny_zoo, tmp_path_factory):
     gains = np.array([0.05, 0.1, 1.0, 0.5], dtype=np.float32)
     add("cartpole", "linear", SourceActor([np.stack([-gains, gains])], [np.zeros(2, np.float32)], "tanh", "argmax"),
         resolve(cartpole), "handmade")
+    add("cartpole", "cartpole-normed", random_actor(rng, hidden=(64, 64)), resolve(cartpole), "ppo")
     acrobot = get_family("acrobot")
     add("acrobot", "acrobot-rand", random_actor(rng, obs_dim=6, d=3, hidden=(16,)), resolve(acrobot), "ppo")
     for env, name, steps, overrides, output in [
