@@ -158,7 +158,7 @@ def source_actors(target: Target) -> list[SourceActor]:
         raise UserError("the target's source bank lists no sources: cannot export it")
     for k, s in enumerate(sources):
         if not isinstance(s, SourceActor):
-            name = recorded[k]["id"] if k < len(recorded) else f"#{k}"
+            name = recorded[k]["id"] if k < len(recorded) else getattr(s, "name", f"#{k}")
             raise UserError(f"source {name} is a Python controller ({type(s).__name__}), not MLP data: "
                             "it cannot go into an ONNX graph")
     return sources
@@ -187,7 +187,7 @@ def metadata(target: Target, obs_dim: int) -> dict[str, str]:
         "multipolar.method": str(cfg.get("method", "")),
         "multipolar.seed": str(cfg.get("seed", "")),
         "multipolar.target": json.dumps(cfg.get("target", {}), sort_keys=True),
-        "multipolar.sources": json.dumps([{"id": s["id"], "content_hash": s["content_hash"]}
+        "multipolar.sources": json.dumps([{k: s[k] for k in ("id", "content_hash", "ref") if k in s}
                                           for s in cfg.get("sources") or []]),
         "multipolar.input": f"{INPUT}: float32 (batch, {obs_dim}), the raw observation as the env returns it "
                             "(the graph normalises it)",
