@@ -203,7 +203,8 @@ def sweep(
     targets: Annotated[str, typer.Option("--targets", "--target", help="Target instance ids: 8-15.")],
     methods: Annotated[str, typer.Option("--methods", "--method", help="Comma list, e.g. mlp,rpl,a2t,multipolar.")]
     = "mlp,rpl,a2t,multipolar",
-    k: Annotated[int, typer.Option("--k", min=1, max=1024, help="Sources per set (K).")] = 4,
+    k: Annotated[str, typer.Option("--k", help="Sources per set (K); several, e.g. 4,8,16, each get sets of "
+                                   "their own (paper Table 4).")] = "4",
     source_sets: Annotated[int, typer.Option("--source-sets", min=1, max=1000,
                                              help="Random source sets per target.")] = 3,
     seeds: Annotated[str, typer.Option("--seeds", "--seed", help="Training seeds: 1,2,3.")] = "1,2,3",
@@ -221,6 +222,13 @@ def sweep(
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the plan, run nothing.")] = False,
     mix_physics: Annotated[bool, typer.Option("--mix-physics", help="Draw sources trained under any physics, "
                                               "not only the targets'.")] = False,
+    designs: Annotated[str, typer.Option("--designs", help="How sets are drawn: random (the paper's protocol), "
+                                         "or from pools by source quality (paper Table 3), e.g. "
+                                         "4-high,2-high-2-low,4-low; several in one sweep.")] = "random",
+    high_above: Annotated[Optional[float], typer.Option("--high-above", help="High pool: final return in their own "
+                                                        "instance at least this.")] = None,
+    low_below: Annotated[Optional[float], typer.Option("--low-below", help="Low pool: final return at most this.")]
+    = None,
     threads: ThreadsOpt = 1,
 ) -> None:
     """The paper's protocol: per target, random K-source sets from the zoo x methods x seeds.
@@ -229,6 +237,9 @@ def sweep(
 
     Example: multipolar sweep --instances zoo/instances/cartpole.json --targets 8-15 \\
     --methods mlp,rpl,a2t,multipolar --k 4 --source-sets 3 --seeds 1,2,3 --timesteps 100000 -j 2
+
+    Ablations and source quality: --methods multipolar,multipolar-fixed-agg,multipolar-no-aux-state \\
+    --designs 4-high,2-high-2-low,4-low --high-above 400 --low-below 100
     """
     from multipolar_cli.errors import UserError
     from multipolar_cli.fileio import check_output_dir
@@ -236,8 +247,9 @@ def sweep(
     from multipolar_cli.training.runner import run_jobs
     from multipolar_cli.zoo.refs import resolve_all, zoo_sources
 
-    if k < 1 or source_sets < 1:
-        raise UserError("--k and --source-sets must be at least 1")
+    ks = parse_ints(k, "--k", ranges=False)
+    if min(ks) < 1 or max(ks) > 1024:
+        raise UserError("--k: sources per set must be between 1 and 1024")
     method_list, inst_set, family, cfg, zoo_obj = _targets_setup(methods, "--methods", instances_file, config, sets,
                                                                  timesteps, zoo)
     if pool is not None:
@@ -248,8 +260,9 @@ def sweep(
         for p in problems:  # a file we cannot read may be of any family: say so, draw from the rest
             _warn(f"skipped {p}")
     plan = sweep_lib.plan(family, [inst_set.get(t) for t in parse_ints(targets, "--targets")], method_list,
-                          parse_ints(seeds, "--seeds"), cfg, entries, zoo_obj, runs, k, source_sets,
-                          sampling_seed, str(instances_file), overwrite, mix_physics)
+                          parse_ints(seeds, "--seeds"), cfg, entries, zoo_obj, runs, ks, source_sets,
+                          sampling_seed, str(instances_file), overwrite, mix_physics,
+                          parse_names(designs, "--designs"), high_above, low_below)
     if dry_run:
         for job in plan:
             print(f"{job.name}\t{','.join(job.sources) or '-'}")

@@ -298,7 +298,10 @@ def run_name(family: str, method: str, k: int, instance_id: int, seed: int, fing
 
 def make_transfer_job(family: EnvFamily, target: Instance, method: str, seed: int, cfg: TrainConfig,
                       entries: Sequence[Source], zoo: Zoo, runs: str | Path,
-                      instances_file: str | None = None, overwrite: bool = False) -> TransferJob:
+                      instances_file: str | None = None, overwrite: bool = False,
+                      design: dict | None = None) -> TransferJob:
+    """`design`: how a sweep chose the sources (e.g. {"name": "4-high", ...}); None for the paper's
+    random sets or sources given by hand. A named design is part of the run's identity."""
     used = sources_for(method, entries)
     ids = [e.meta.id for e in used]
     hashes = [e.meta.content_hash for e in used]
@@ -308,11 +311,16 @@ def make_transfer_job(family: EnvFamily, target: Instance, method: str, seed: in
                    "config": {k: v for k, v in config.items() if v is not None}}
     if target.physics != DEFAULT_PHYSICS:
         fingerprint["physics"] = target.physics
+    if design is not None and method != "mlp":
+        fingerprint["design"] = design
     name = run_name(family.name, method, len(used), target.id, seed, fingerprint)
+    meta: dict[str, Any] = {"instances_file": instances_file}
+    if design is not None and method != "mlp":
+        meta["design"] = design
     return TransferJob(
         family=family.name, instance=target.model_dump(), method=method, seed=seed, config=config,
         sources=ids, source_hashes=hashes, zoo=str(zoo.root), runs=str(runs), name=name,
-        meta={"instances_file": instances_file}, overwrite=overwrite, source_records=[e.record() for e in used],
+        meta=meta, overwrite=overwrite, source_records=[e.record() for e in used],
     )
 
 
@@ -331,8 +339,9 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
         report(done.get("timesteps", 0), done.get("final_return"))
         return {"name": job.name, "path": str(final_dir), "final_return": done.get("final_return"), "skipped": True}
     # a folder of its own: two processes given the same run never write into each other's files
-    work = new_partial(Path(job.runs), job.name)
+    work = Path(job.runs) / f"{job.name}.partial-{uuid.uuid4().hex[:8]}"
     try:
+        new_partial(work)
         status = train_into(job, work, report)
     except KeyboardInterrupt:  # the user stopped it: nothing to inspect, nothing left behind
         shutil.rmtree(work, ignore_errors=True)
@@ -341,10 +350,9 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
     return {"name": job.name, "path": str(final_dir), "final_return": status["final_return"], "skipped": kept}
 
 
-def new_partial(runs: Path, name: str) -> Path:
-    """`<runs>/<name>.partial-<random>`, with the owning process recorded, so that one left behind by a
-    killed process can be told from one still being written (`fileio.clean_partials`)."""
-    work = runs / f"{name}.partial-{uuid.uuid4().hex[:8]}"
+def new_partial(work: Path) -> Path:
+    """Make `work` (`<runs>/<name>.partial-<random>`) with the owning process recorded, so that one left
+    behind by a killed process can be told from one still being written (`fileio.leftovers`)."""
     work.mkdir(parents=True)
     atomic_write_json(work / OWNER_FILE, owner_record())
     return work

@@ -138,6 +138,15 @@ def _interrupt(pool: ProcessPoolExecutor, grace: float = 30.0) -> None:
     pool.shutdown(wait=False, cancel_futures=True)
 
 
+def _remove_debris(jobs: Sequence[Any]) -> None:
+    from pathlib import Path
+
+    from multipolar_cli.fileio import leftovers, remove
+
+    for runs in {str(j.runs) for j in jobs if hasattr(j, "runs")}:
+        remove(leftovers(Path(runs), failed_too=False))
+
+
 def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: Console | None = None) -> list[Outcome]:
     """Run every job; a failing job is reported and does not stop the others."""
     console = console or Console(stderr=True)
@@ -195,8 +204,10 @@ def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: C
                 pool.shutdown()
             except BaseException:
                 # Ctrl-C reached the whole process group, or SIGTERM / SIGINT only this process: the
-                # workers get SIGINT, which removes their unfinished run folders, and are waited for
+                # workers get SIGINT, which removes their unfinished run folders, and are waited for;
+                # what a worker could not remove (stopped between two steps) goes after them
                 _interrupt(pool)
+                _remove_debris(jobs)
                 raise
             finally:
                 stop.set()
