@@ -160,3 +160,69 @@ def zoo_evaluate(
                   f"{r['random_mean']:.1f} ± {r['random_std']:.1f}")
     out.print(t)
 
+
+
+@zoo_app.command("push")
+def zoo_push(
+    entry_ids: Annotated[str, typer.Argument(help="Zoo id(s) to upload: a or a,b,c.")],
+    repo: Annotated[str, typer.Option("--repo", help="Hugging Face Hub model repo: ORG/NAME (created if missing).")],
+    private: Annotated[bool, typer.Option("--private", help="Create the repo private (an existing repo keeps its "
+                                          "visibility; a public one is refused).")] = False,
+    zoo: ZooOpt = None,
+) -> None:
+    """Upload zoo entries to a Hugging Face Hub model repo, byte for byte, with a model card.
+
+    One commit adds the entries' .safetensors files and a README.md model card (library multipolar,
+    env ids as tags, each entry's final return as a mean_reward result, a table of all the repo's
+    entries). Prints the repo URL and the commit. The token comes from HF_TOKEN or `hf auth login`
+    (never printed); HF_ENDPOINT points at another Hub.
+
+    Example: multipolar zoo push cartpole-i0-s1,cartpole-i1-s1 --repo my-org/cartpole-sources
+    """
+    from multipolar_cli.zoo.hub import parse_repo, push
+    from multipolar_cli.zoo.store import Zoo
+
+    repo_id, revision = parse_repo(repo)
+    if revision is not None:
+        from multipolar_cli.errors import UserError
+
+        raise UserError(f"--repo takes ORG/NAME: a push goes to the main branch, not @{revision}")
+    z = Zoo(zoo)
+    entries = [z.load(i) for i in parse_names(entry_ids, "zoo ids")]  # the full check before anything goes up
+    problems: list[str] = []
+    url, commit = push(entries, repo_id, private, problems)
+    for p in problems:
+        _warn(p)
+    err.print(f"pushed {len(entries)} entr{'y' if len(entries) == 1 else 'ies'} to {repo_id}", markup=False,
+              highlight=False)
+    print(url)
+    print(f"commit {commit}")
+
+
+@zoo_app.command("pull")
+def zoo_pull(
+    repo: Annotated[str, typer.Argument(help="Hub repo: ORG/NAME or ORG/NAME@REVISION (branch, tag or commit).")],
+    zoo: ZooOpt = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace existing entries.")] = False,
+) -> None:
+    """Add a Hugging Face Hub repo's zoo entries to the zoo, after the full integrity check.
+
+    Only *.safetensors files are downloaded: pickles or anything else in the repo are never fetched
+    nor loaded. Every file is checked (header, metadata, content hash, shapes) before any is written.
+    With HF_HUB_OFFLINE=1 the files come from the local Hub cache of an earlier pull. Prints each
+    imported file and the commit they came from.
+
+    Example: multipolar zoo pull my-org/cartpole-sources --zoo myzoo
+    Example: multipolar zoo pull my-org/cartpole-sources@v1 --zoo myzoo --overwrite
+    """
+    from multipolar_cli.fileio import check_output_dir
+    from multipolar_cli.zoo.hub import parse_repo, pull
+    from multipolar_cli.zoo.store import Zoo
+
+    repo_id, revision = parse_repo(repo)
+    root = Zoo(zoo).root
+    check_output_dir(root, "--zoo")
+    paths, commit = pull(repo_id, revision, root, overwrite)
+    for p in paths:
+        print(f"imported {p}")
+    print(f"from {repo_id}@{revision or 'main'} commit {commit}")

@@ -1,0 +1,338 @@
+"""Zoo entries on the Hugging Face Hub: push them to a model repo with a model card, pull them back.
+
+Only huggingface_hub's public API does the talking (`HfApi`, `snapshot_download`, `ModelCard`). A pull
+fetches the file types we load (`*.safetensors`) and nothing else, so a pickle in the repo is neither
+downloaded nor loaded, and every file then goes through the full zoo check (`store.import_entries`:
+header, metadata, content hash, shapes) before one byte lands in the zoo. Files go up and come down
+unchanged: what you pull is bit-identical to what was pushed.
+
+Settings are huggingface_hub's own, read when it is imported: `HF_ENDPOINT` (another Hub), `HF_HUB_OFFLINE=1`
+(serve pulls from the local cache, `HF_HUB_CACHE`), and the token from `HF_TOKEN` or `hf auth login`'s
+token file. A token is never printed. Every Hub, HTTP or network failure becomes one `UserError` line.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+
+from multipolar_cli.errors import UserError
+from multipolar_cli.zoo.store import SourceMeta, ZooEntry, import_entries, load_source
+
+ZOO_PATTERNS = ("*.safetensors",)  # the only files a pull fetches: what `load_source` reads
+CARD_FILE = "README.md"
+# bounds on what a repo can make us download (checked on the file sizes the Hub lists before any download);
+# a zoo entry is a small MLP (the shipped ones are 24 KB)
+MAX_FILE_BYTES = 64 * 2**20
+MAX_FILES = 4096
+REVISION_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._/-]{0,199}$")
+
+
+def parse_repo(text: str) -> tuple[str, str | None]:
+    """`ORG/NAME` or `ORG/NAME@REV` (a branch, tag or commit sha) -> (repo_id, revision or None)."""
+    from huggingface_hub.errors import HFValidationError
+    from huggingface_hub.utils import validate_repo_id
+
+    repo_id, at, revision = text.strip().partition("@")
+    expected = "expected ORG/NAME or ORG/NAME@REVISION, e.g. my-org/cartpole-sources@main"
+    if repo_id.count("/") != 1:
+        raise UserError(f"{text!r} is not a Hub repo id ({expected})")
+    try:
+        validate_repo_id(repo_id)
+    except HFValidationError:
+        raise UserError(f"{text!r} is not a Hub repo id: names take letters, digits, '-', '_' and '.', "
+                        f"at most 96 characters ({expected})") from None
+    if at and (not REVISION_RE.match(revision) or ".." in revision or revision.endswith(("/", ".lock"))):
+        raise UserError(f"{text!r}: {revision!r} is not a revision (a branch, tag or commit sha)")
+    return repo_id, (revision if at else None)
+
+
+def matching_files(folder: Path, patterns: Sequence[str]) -> list[Path]:
+    """The files under `folder` whose repo path matches `patterns` (huggingface_hub's own matching)."""
+    from huggingface_hub.utils import filter_repo_objects
+
+    if not folder.is_dir():
+        return []
+    rel = sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file())
+    return [folder / r for r in filter_repo_objects(rel, allow_patterns=list(patterns))]
+
+
+def snapshot(repo_id: str, revision: str | None, patterns: Sequence[str]) -> tuple[Path, str]:
+    """A local folder with the repo's files that match `patterns` (fnmatch on repo paths, e.g.
+    `("*.safetensors",)`; no other file is requested), and the commit sha they come from.
+
+    Online, the revision is resolved and the files' listed sizes bounded before anything is downloaded;
+    with HF_HUB_OFFLINE=1 the folder comes from the local Hub cache. The folder is the cache's snapshot of
+    that commit: it may also hold files other tools fetched into the shared cache, so pick files with
+    `matching_files(folder, patterns)`.
+    """
+    folder, commit, files = _snapshot(repo_id, revision, patterns)
+    if not files:
+        raise UserError(f"hub: {_where(repo_id, revision, commit)} has no files matching {', '.join(patterns)}")
+    return folder, commit
+
+
+def pull(repo_id: str, revision: str | None, zoo_dir: Path, overwrite: bool = False) -> tuple[list[Path], str]:
+    """Import every zoo entry of a Hub repo (at `revision`, default main) into `zoo_dir`: only
+    `*.safetensors` files are fetched, each fully checked, and none is written unless all pass.
+    Returns the written paths and the commit sha they came from (their provenance)."""
+    folder, commit = snapshot(repo_id, revision, ZOO_PATTERNS)
+    try:
+        return import_entries(matching_files(folder, ZOO_PATTERNS), zoo_dir, overwrite), commit
+    except UserError as e:
+        raise UserError(f"{_where(repo_id, revision, commit)}: {e}") from None
+
+
+def push(entries: Sequence[ZooEntry], repo_id: str, private: bool = False,
+         problems: list[str] | None = None) -> tuple[str, str]:
+    """Upload zoo entries, unchanged, to the model repo `repo_id` (created if missing) in one commit with
+    a model card (`README.md`) describing every entry the repo then holds. Returns (repo URL, commit sha).
+
+    The card lists the entries already in the repo too: they are fetched and checked like a pull, and any
+    that fails is left out of the card with its reason appended to `problems` (raised when not given)."""
+    from huggingface_hub import CommitOperationAdd, HfApi, is_offline_mode
+
+    _check_repo_id(repo_id)
+    if is_offline_mode():
+        raise UserError("hub: HF_HUB_OFFLINE=1 is set, and pushing needs the Hub")
+    if not entries:
+        raise UserError("hub: nothing to push")
+    ids = [e.meta.id for e in entries]
+    if len(set(ids)) != len(ids):
+        raise UserError(f"hub: an entry is given twice ({', '.join(sorted({i for i in ids if ids.count(i) > 1}))})")
+    files = {f"{e.meta.id}.safetensors": e.path.read_bytes() for e in entries}  # the bytes as they are
+    with _hub_errors(repo_id, None, writing=True):
+        api = HfApi()
+        url = api.create_repo(repo_id, private=private, exist_ok=True)
+        info = api.model_info(repo_id, files_metadata=True)
+        if private and not info.private:
+            raise UserError(f"hub: {repo_id} already exists and is public; --private does not change that (its "
+                            "visibility is a repo setting on the Hub). Nothing was pushed")
+        kept = [s.rfilename for s in info.siblings or [] if s.rfilename not in files
+                and s.rfilename.endswith(".safetensors") and "/" not in s.rfilename]
+        metas = [e.meta for e in entries]
+        if kept:  # the card describes the whole repo: read (and check) what is already there
+            folder, _, _ = _snapshot(repo_id, info.sha, kept)
+            for path in matching_files(folder, kept):
+                try:
+                    metas.append(load_source(path).meta)
+                except UserError as e:
+                    if problems is None:
+                        raise UserError(f"hub: {repo_id} holds a zoo file that fails the check ({e})") from None
+                    problems.append(f"{path.name} left out of the model card: {e}")
+        card = model_card(repo_id, metas)
+        ops = [CommitOperationAdd(path_in_repo=name, path_or_fileobj=data) for name, data in files.items()]
+        ops.append(CommitOperationAdd(path_in_repo=CARD_FILE, path_or_fileobj=str(card).encode()))
+        # parent_commit: if someone else pushed since we read the repo, the Hub refuses (412) rather than
+        # letting this card overwrite theirs with a list that misses their entries
+        commit = api.create_commit(repo_id, ops, commit_message=f"multipolar: add {', '.join(sorted(ids))}",
+                                   parent_commit=info.sha)
+    return str(url), commit.oid
+
+
+def model_card(repo_id: str, metas: Sequence[SourceMeta]):
+    """The repo's `README.md`: Hub metadata (library, tags, env ids, each entry's final return as a
+    `mean_reward` evaluation result) and a table of the entries with how to use them."""
+    from huggingface_hub import EvalResult, ModelCard, ModelCardData
+
+    metas = sorted(metas, key=lambda m: m.id)
+    env_ids = sorted({m.env_id for m in metas})
+    results = [
+        EvalResult(task_type="reinforcement-learning", task_name="reinforcement-learning",
+                   dataset_type=m.env_id, dataset_name=m.env_id, dataset_config=m.id,
+                   dataset_args={"instance": m.instance.id, "physics": m.instance.physics, **m.instance.params},
+                   metric_type="mean_reward", metric_name="final return (mean of the last 100 training episodes)",
+                   metric_value=m.final_return, verified=False)
+        for m in metas if m.final_return is not None
+    ]
+    data = ModelCardData(library_name="multipolar", model_name=repo_id.split("/")[1], eval_results=results or None,
+                         tags=["reinforcement-learning", "deep-reinforcement-learning", "multipolar", *env_ids])
+    first = metas[0].id
+    rows = "\n".join(
+        f"| `{m.id}` | {m.env_id} ({m.family}) | instance {m.instance.id}: "
+        f"{', '.join(f'{k}={v:.4g}' for k, v in m.instance.params.items())} | {m.instance.physics} | {m.algorithm} | "
+        f"{m.timesteps:,} | {'n/a' if m.final_return is None else f'{m.final_return:.1f}'} | "
+        f"`{m.content_hash[:19]}…` |"
+        for m in metas
+    )
+    body = f"""
+# {repo_id}: MULTIPOLAR source policies
+
+{len(metas)} frozen source polic{'y' if len(metas) == 1 else 'ies'} for transfer reinforcement learning with
+[multipolar](https://pypi.org/project/multipolar/) (MULTIPOLAR, Barekatain et al., IJCAI 2020). Each is one
+`<id>.safetensors` file: the deterministic actor's layers, its own observation statistics, and metadata
+(env, instance parameters, training run, a sha256 content hash over all of it). Loading one parses arrays
+and JSON only: no pickle, no code.
+
+| id | env | instance parameters | physics | algorithm | timesteps | final return | content hash |
+|---|---|---|---|---|---|---|---|
+{rows}
+
+Final return: the mean return of the source's last 100 training episodes in its own instance.
+
+## Use
+
+```bash
+pip install multipolar
+multipolar zoo pull {repo_id} --zoo myzoo         # every entry, fully checked, into myzoo/
+multipolar zoo pull {repo_id}@<commit> --zoo myzoo  # pinned to a commit
+multipolar zoo list --zoo myzoo
+```
+
+Or name sources on the Hub directly: `--sources hf:{repo_id}/{first}` (e.g. in `multipolar transfer`).
+"""
+    return ModelCard(f"---\n{data.to_yaml()}\n---\n{body}")
+
+
+# internals ---------------------------------------------------------------------------------------------------
+
+
+def _check_repo_id(repo_id: str) -> None:
+    parsed, revision = parse_repo(repo_id)
+    if revision is not None:
+        raise UserError(f"{repo_id!r} is not a Hub repo id (ORG/NAME, without @REVISION)")
+
+
+def _where(repo_id: str, revision: str | None, commit: str | None = None) -> str:
+    at = f"@{revision}" if revision else ""
+    return f"{repo_id}{at}" + (f" (commit {commit[:12]})" if commit and commit != revision else "")
+
+
+def _snapshot(repo_id: str, revision: str | None, patterns: Sequence[str]) -> tuple[Path, str, list[Path]]:
+    from huggingface_hub import HfApi, is_offline_mode, snapshot_download
+    from huggingface_hub.utils import filter_repo_objects
+
+    _check_repo_id(repo_id)
+    offline = is_offline_mode()
+    with _hub_errors(repo_id, revision):
+        sha = None
+        if not offline:
+            info = HfApi().model_info(repo_id, revision=revision, files_metadata=True)
+            sha = info.sha
+            by_name = {s.rfilename: s for s in info.siblings or []}
+            wanted = list(filter_repo_objects(sorted(by_name), allow_patterns=list(patterns)))
+            if len(wanted) > MAX_FILES:
+                raise UserError(f"hub: {_where(repo_id, revision, sha)} has {len(wanted)} files matching "
+                                f"{', '.join(patterns)}, more than the {MAX_FILES} a pull takes")
+            for name in wanted:
+                size = by_name[name].size
+                if size is not None and size > MAX_FILE_BYTES:
+                    raise UserError(f"hub: {_where(repo_id, revision, sha)}: {name} has {size:,} bytes, more than "
+                                    f"the {MAX_FILE_BYTES:,} a zoo file may have; nothing was downloaded")
+            if not wanted:  # nothing to fetch: say so without a download call
+                return Path(), sha, []
+        folder = Path(snapshot_download(repo_id, revision=revision, allow_patterns=list(patterns)))
+    commit = folder.name  # the cache keeps each commit's files in snapshots/<sha>
+    if sha is not None and commit != sha:
+        raise UserError(f"hub: {repo_id} moved to another commit during the pull; pull again")
+    return folder, commit, matching_files(folder, patterns)
+
+
+def _transport_errors() -> tuple[type[Exception], ...]:
+    """The HTTP library's network errors (httpx2 in huggingface_hub 2, httpx in 1), which it raises as is."""
+    for name in ("httpx2", "httpx"):
+        try:
+            mod = __import__(name)
+            return (mod.TransportError,)
+        except ImportError:
+            continue
+    return ()
+
+
+def _token_hint(writing: bool) -> str:
+    from huggingface_hub import get_token
+
+    if get_token() is None:
+        return "no Hub token is set: set HF_TOKEN or run `hf auth login`"
+    need = "write access to it" if writing else "read access to it"
+    return f"the Hub token (from HF_TOKEN or `hf auth login`) was refused or lacks {need}; check it with `hf auth whoami`"
+
+
+@contextmanager
+def _hub_errors(repo_id: str, revision: str | None, writing: bool = False) -> Iterator[None]:
+    """Turn what huggingface_hub and its HTTP library raise into one line, with a hint on what to do."""
+    from huggingface_hub import constants, get_token
+    from huggingface_hub.errors import (
+        GatedRepoError, HfHubHTTPError, HFValidationError, LocalEntryNotFoundError, OfflineModeIsEnabled, RemoteEntryNotFoundError,
+        RepositoryNotFoundError, RevisionNotFoundError,
+    )
+
+    hub = constants.ENDPOINT
+    where = _where(repo_id, revision)
+    hf_logger = logging.getLogger("huggingface_hub")
+    level = hf_logger.level
+    hf_logger.setLevel(logging.ERROR)  # its retry and fallback warnings: we report the outcome in one line
+    message: str | None = None
+    try:
+        with _no_progress_bars():
+            yield
+    except UserError:
+        raise
+    except GatedRepoError:
+        message = f"hub: {repo_id} is gated: accept its conditions on {hub}/{repo_id}, then {_token_hint(writing)}"
+    except RepositoryNotFoundError:
+        message = f"hub: repo {repo_id} not found on {hub} (if it is private: {_token_hint(writing)})"
+    except RevisionNotFoundError:
+        message = f"hub: {repo_id} has no revision {revision or 'main'!r} (a branch, tag or commit sha)"
+    except RemoteEntryNotFoundError:
+        message = f"hub: {where}: a file listed by the Hub is missing; pull again"
+    except OfflineModeIsEnabled:
+        message = f"hub: HF_HUB_OFFLINE=1 is set, and {where} needs the Hub"
+    except LocalEntryNotFoundError:  # the Hub could not be used, and the cache lacks some or all of the files
+        why = "HF_HUB_OFFLINE=1 is set" if constants.HF_HUB_OFFLINE else f"cannot reach {hub}"
+        message = (f"hub: {why}, and {where} is not (or not wholly) in the local Hub cache ({constants.HF_HUB_CACHE}); "
+                   "pull it once online")
+    except HfHubHTTPError as e:
+        status = e.response.status_code if e.response is not None else None
+        if status == 401:
+            message = f"hub: {hub} answered 401 unauthorized for {where}: {_token_hint(writing)}"
+        elif status == 403:
+            message = f"hub: {hub} answered 403 forbidden for {where}: {_token_hint(writing)}"
+        elif status == 412:
+            message = f"hub: {repo_id} changed while pushing (someone else committed); push again"
+        else:
+            said = (e.server_message or "").strip().splitlines()
+            message = f"hub: {hub} answered HTTP {status} for {where}" + (f": {said[0]}" if said else "")
+    except ValueError as e:
+        if not (isinstance(e, HFValidationError) or str(e).startswith("Invalid metadata")):
+            raise  # a bug of ours, not the user's to fix
+        # the Hub refused the model card's metadata (validate-yaml), or the client refused an argument
+        lines = [line.strip(" -") for line in str(e).splitlines() if line.strip(" -")]
+        message = f"hub: {where}: {'; '.join(lines) or type(e).__name__}"
+    except _transport_errors() as e:
+        kind = type(e).__name__
+        text = (str(e).splitlines() or [""])[0]
+        if "Connect" in kind:
+            message = f"hub: cannot connect to {hub} ({text or kind}); with HF_HUB_OFFLINE=1 a pull reads the local cache"
+        elif "Timeout" in kind:
+            message = f"hub: {hub} did not answer in time ({kind}); try again"
+        else:
+            message = f"hub: the connection to {hub} was dropped ({text or kind}); try again"
+    finally:
+        hf_logger.setLevel(level)
+    if message is not None:
+        token = get_token()
+        if token:
+            message = message.replace(token, "***")  # in case a server or library echoes it back
+        raise UserError(message)
+
+
+@contextmanager
+def _no_progress_bars() -> Iterator[None]:
+    """huggingface_hub's download bars are noise for kilobyte files; restore whatever was set before."""
+    from huggingface_hub.utils import are_progress_bars_disabled, disable_progress_bars, enable_progress_bars
+
+    if os.environ.get("HF_HUB_DISABLE_PROGRESS_BARS") is not None:  # the user's choice, either way
+        yield
+        return
+    was = are_progress_bars_disabled()
+    disable_progress_bars()
+    try:
+        yield
+    finally:
+        if not was:
+            enable_progress_bars()
