@@ -22,7 +22,7 @@ import threading
 from collections.abc import Callable
 from datetime import datetime, timezone
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-from pathlib import Path, PurePosixPath
+from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qs, unquote, urlsplit
 
@@ -119,7 +119,8 @@ class Store:
                 files[path] = oid
             self._n += 1
             record = {"parent": head, "summary": summary, "date": _now(), "files": dict(sorted(files.items()))}
-            sha = hashlib.sha1(json.dumps({**record, "n": self._n, "repo": repo_id}, sort_keys=True).encode()).hexdigest()
+            unique = json.dumps({**record, "n": self._n, "repo": repo_id}, sort_keys=True)
+            sha = hashlib.sha1(unique.encode()).hexdigest()
             (self._dir(repo_id) / "commits" / f"{sha}.json").write_text(json.dumps(record, indent=1))
             r["branches"][branch] = sha
             self._save_repo(repo_id, r)
@@ -127,8 +128,7 @@ class Store:
 
 
 def _check_path(path: str) -> None:
-    p = PurePosixPath(path)
-    if not path or path.startswith("/") or any(part in ("", ".", "..") for part in path.split("/")) or p.is_absolute():
+    if not path or any(part in ("", ".", "..") for part in path.split("/")):  # also refuses a leading "/"
         raise HubError(400, f"Invalid path: {path!r}")
 
 
@@ -137,7 +137,7 @@ def _now() -> str:
 
 
 def _front_matter(content: str) -> Any:
-    m = re.match(r"^---\s*\n(.*?)\n---\s*(\n|$)", content, re.S)
+    m = re.match(r"^---\s*\n(.*?)\n---\s*(\n|$)", content, re.DOTALL)
     return yaml.safe_load(m.group(1)) if m else None
 
 
@@ -473,7 +473,8 @@ class _Handler(BaseHTTPRequestHandler):
             start = int(m.group(1))
             end = min(int(m.group(2)) if m.group(2) else len(data) - 1, len(data) - 1)
             if start > end:
-                raise HubError(416, "Requested range not satisfiable", headers={"Content-Range": f"bytes */{len(data)}"})
+                raise HubError(416, "Requested range not satisfiable",
+                               headers={"Content-Range": f"bytes */{len(data)}"})
             headers["Content-Range"] = f"bytes {start}-{end}/{len(data)}"
             return 206, headers, data[start : end + 1]
         return 200, headers, data

@@ -35,9 +35,9 @@ def build_zoo(root: Path, seed: int = 0) -> dict[str, Path]:
         obs, act = env_spaces(family, params)
         sizes = [obs.shape[0], *hidden, act.n]
         kw = {"obs_mean": rng.normal(size=sizes[0]), "obs_var": rng.uniform(0.5, 2, size=sizes[0])} if norm else {}
-        actor = SourceActor([rng.normal(size=(sizes[i + 1], sizes[i])).astype(np.float32) for i in range(len(sizes) - 1)],
-                            [rng.normal(size=sizes[i + 1]).astype(np.float32) for i in range(len(sizes) - 1)],
-                            "tanh", "argmax", **kw)
+        layers = range(len(sizes) - 1)
+        actor = SourceActor([rng.normal(size=(sizes[i + 1], sizes[i])).astype(np.float32) for i in layers],
+                            [rng.normal(size=sizes[i + 1]).astype(np.float32) for i in layers], "tanh", "argmax", **kw)
         entry_id = f"{family_name}-i{instance}-s{seed + 1}"
         meta = {"id": entry_id, "family": family_name, "env_id": family.env_id,
                 "instance": {"id": instance, "params": params, "key": f"k{instance}"}, "algorithm": "ppo",
@@ -80,7 +80,7 @@ def inproc(monkeypatch, tmp_path, hub) -> Path:
     monkeypatch.setattr(constants, "HF_HUB_CACHE", str(tmp_path / "hf-cache"))
     monkeypatch.setattr(constants, "HF_HUB_OFFLINE", False)
     monkeypatch.setattr(constants, "HF_TOKEN_PATH", str(tmp_path / "no-token-file"))
-    monkeypatch.setattr(constants, "AGENT_HARNESSES_PATH", str(tmp_path / "agent-harnesses.json"))
+    monkeypatch.setattr(constants, "AGENT_HARNESSES_PATH", str(tmp_path / "agent-harnesses.json"), raising=False)
     monkeypatch.delenv("HUGGING_FACE_HUB_TOKEN", raising=False)
     monkeypatch.setenv("HF_TOKEN", hub.token)
     return tmp_path / "hf-cache"
@@ -132,7 +132,7 @@ def test_model_card_carries_the_metadata(tmp_path, hub, inproc, zoo_files):
     from huggingface_hub import ModelCard, hf_hub_download
 
     first, second = entries(list(zoo_files.values())[:2]), entries(list(zoo_files.values())[2:])
-    url, c1 = zoo_hub.push(first, REPO)
+    _, c1 = zoo_hub.push(first, REPO)
     _, c2 = zoo_hub.push(second, REPO)  # a later push: the card then lists every entry of the repo
     assert c1 != c2 and hub.head(REPO) == c2
     card = ModelCard.load(hf_hub_download(REPO, "README.md", revision=c2))
@@ -150,7 +150,8 @@ def test_model_card_carries_the_metadata(tmp_path, hub, inproc, zoo_files):
         assert {k: r.dataset_args[k] for k in m.instance.params} == m.instance.params
     for i, m in metas.items():  # the table: one row per entry, with its content hash
         row = next(line for line in card.text.splitlines() if line.startswith(f"| `{i}`"))
-        assert m.env_id in row and m.instance.physics in row and m.content_hash[:19] in row and f"{m.timesteps:,}" in row
+        assert m.env_id in row and m.instance.physics in row and m.content_hash[:19] in row
+        assert f"{m.timesteps:,}" in row
     assert f"multipolar zoo pull {REPO}" in card.text and f"--sources hf:{REPO}/" in card.text
     # pushing the same entries again changes nothing: no new commit
     assert zoo_hub.push(second, REPO)[1] == c2

@@ -13,6 +13,8 @@ token file. A token is never printed. Every Hub, HTTP or network failure becomes
 
 from __future__ import annotations
 
+import glob
+import importlib
 import logging
 import os
 import re
@@ -39,6 +41,8 @@ def parse_repo(text: str) -> tuple[str, str | None]:
 
     repo_id, at, revision = text.strip().partition("@")
     expected = "expected ORG/NAME or ORG/NAME@REVISION, e.g. my-org/cartpole-sources@main"
+    if repo_id.startswith("hf:"):
+        raise UserError(f"{text!r}: a repo id here has no hf: prefix ({expected})")
     if repo_id.count("/") != 1:
         raise UserError(f"{text!r} is not a Hub repo id ({expected})")
     try:
@@ -94,10 +98,10 @@ def push(entries: Sequence[ZooEntry], repo_id: str, private: bool = False,
 
     The card lists the entries already in the repo too: they are fetched and checked like a pull, and any
     that fails is left out of the card with its reason appended to `problems` (raised when not given)."""
-    from huggingface_hub import CommitOperationAdd, HfApi, is_offline_mode
+    from huggingface_hub import CommitOperationAdd, HfApi, constants
 
     _check_repo_id(repo_id)
-    if is_offline_mode():
+    if constants.HF_HUB_OFFLINE:
         raise UserError("hub: HF_HUB_OFFLINE=1 is set, and pushing needs the Hub")
     if not entries:
         raise UserError("hub: nothing to push")
@@ -112,8 +116,8 @@ def push(entries: Sequence[ZooEntry], repo_id: str, private: bool = False,
         if private and not info.private:
             raise UserError(f"hub: {repo_id} already exists and is public; --private does not change that (its "
                             "visibility is a repo setting on the Hub). Nothing was pushed")
-        kept = [s.rfilename for s in info.siblings or [] if s.rfilename not in files
-                and s.rfilename.endswith(".safetensors") and "/" not in s.rfilename]
+        kept = [glob.escape(s.rfilename) for s in info.siblings or [] if s.rfilename not in files
+                and s.rfilename.endswith(".safetensors") and "/" not in s.rfilename]  # as fnmatch patterns
         metas = [e.meta for e in entries]
         if kept:  # the card describes the whole repo: read (and check) what is already there
             folder, _, _ = _snapshot(repo_id, info.sha, kept)
@@ -162,11 +166,11 @@ def model_card(repo_id: str, metas: Sequence[SourceMeta]):
     body = f"""
 # {repo_id}: MULTIPOLAR source policies
 
-{len(metas)} frozen source polic{'y' if len(metas) == 1 else 'ies'} for transfer reinforcement learning with
-[multipolar](https://pypi.org/project/multipolar/) (MULTIPOLAR, Barekatain et al., IJCAI 2020). Each is one
-`<id>.safetensors` file: the deterministic actor's layers, its own observation statistics, and metadata
-(env, instance parameters, training run, a sha256 content hash over all of it). Loading one parses arrays
-and JSON only: no pickle, no code.
+{len(metas)} frozen source polic{'y' if len(metas) == 1 else 'ies'} for transfer reinforcement learning with the
+`multipolar` command line (MULTIPOLAR, Barekatain et al., IJCAI 2020). Each is one `<id>.safetensors` file:
+the deterministic actor's layers, its own observation statistics, and metadata (env, instance parameters,
+training run, a sha256 content hash over all of it). Loading one parses arrays and JSON only: no pickle,
+no code.
 
 | id | env | instance parameters | physics | algorithm | timesteps | final return | content hash |
 |---|---|---|---|---|---|---|---|
@@ -177,9 +181,8 @@ Final return: the mean return of the source's last 100 training episodes in its 
 ## Use
 
 ```bash
-pip install multipolar
-multipolar zoo pull {repo_id} --zoo myzoo         # every entry, fully checked, into myzoo/
-multipolar zoo pull {repo_id}@<commit> --zoo myzoo  # pinned to a commit
+multipolar zoo pull {repo_id} --zoo myzoo            # every entry, fully checked, into myzoo/
+multipolar zoo pull {repo_id}@<commit> --zoo myzoo   # pinned to a commit
 multipolar zoo list --zoo myzoo
 ```
 
@@ -192,8 +195,7 @@ Or name sources on the Hub directly: `--sources hf:{repo_id}/{first}` (e.g. in `
 
 
 def _check_repo_id(repo_id: str) -> None:
-    parsed, revision = parse_repo(repo_id)
-    if revision is not None:
+    if parse_repo(repo_id)[1] is not None:
         raise UserError(f"{repo_id!r} is not a Hub repo id (ORG/NAME, without @REVISION)")
 
 
@@ -203,11 +205,11 @@ def _where(repo_id: str, revision: str | None, commit: str | None = None) -> str
 
 
 def _snapshot(repo_id: str, revision: str | None, patterns: Sequence[str]) -> tuple[Path, str, list[Path]]:
-    from huggingface_hub import HfApi, is_offline_mode, snapshot_download
+    from huggingface_hub import HfApi, constants, snapshot_download
     from huggingface_hub.utils import filter_repo_objects
 
     _check_repo_id(repo_id)
-    offline = is_offline_mode()
+    offline = constants.HF_HUB_OFFLINE  # what huggingface_hub's own offline checks read
     with _hub_errors(repo_id, revision):
         sha = None
         if not offline:
@@ -233,14 +235,15 @@ def _snapshot(repo_id: str, revision: str | None, patterns: Sequence[str]) -> tu
 
 
 def _transport_errors() -> tuple[type[Exception], ...]:
-    """The HTTP library's network errors (httpx2 in huggingface_hub 2, httpx in 1), which it raises as is."""
+    """The HTTP library's network errors, which huggingface_hub lets through as they are (httpx2 since
+    huggingface_hub 2, httpx in 1; whichever are installed)."""
+    errors = []
     for name in ("httpx2", "httpx"):
         try:
-            mod = __import__(name)
-            return (mod.TransportError,)
-        except ImportError:
+            errors.append(importlib.import_module(name).TransportError)
+        except (ImportError, AttributeError):
             continue
-    return ()
+    return tuple(errors)
 
 
 def _token_hint(writing: bool) -> str:
@@ -249,7 +252,8 @@ def _token_hint(writing: bool) -> str:
     if get_token() is None:
         return "no Hub token is set: set HF_TOKEN or run `hf auth login`"
     need = "write access to it" if writing else "read access to it"
-    return f"the Hub token (from HF_TOKEN or `hf auth login`) was refused or lacks {need}; check it with `hf auth whoami`"
+    return (f"the Hub token (from HF_TOKEN or `hf auth login`) was refused or lacks {need}; "
+            "check it with `hf auth whoami`")
 
 
 @contextmanager
@@ -257,8 +261,14 @@ def _hub_errors(repo_id: str, revision: str | None, writing: bool = False) -> It
     """Turn what huggingface_hub and its HTTP library raise into one line, with a hint on what to do."""
     from huggingface_hub import constants, get_token
     from huggingface_hub.errors import (
-        GatedRepoError, HfHubHTTPError, HFValidationError, LocalEntryNotFoundError, OfflineModeIsEnabled, RemoteEntryNotFoundError,
-        RepositoryNotFoundError, RevisionNotFoundError,
+        GatedRepoError,
+        HfHubHTTPError,
+        HFValidationError,
+        LocalEntryNotFoundError,
+        OfflineModeIsEnabled,
+        RemoteEntryNotFoundError,
+        RepositoryNotFoundError,
+        RevisionNotFoundError,
     )
 
     hub = constants.ENDPOINT
@@ -307,7 +317,7 @@ def _hub_errors(repo_id: str, revision: str | None, writing: bool = False) -> It
         kind = type(e).__name__
         text = (str(e).splitlines() or [""])[0]
         if "Connect" in kind:
-            message = f"hub: cannot connect to {hub} ({text or kind}); with HF_HUB_OFFLINE=1 a pull reads the local cache"
+            message = f"hub: cannot connect to {hub} ({text or kind}); with HF_HUB_OFFLINE=1 a pull reads the cache"
         elif "Timeout" in kind:
             message = f"hub: {hub} did not answer in time ({kind}); try again"
         else:
@@ -316,7 +326,7 @@ def _hub_errors(repo_id: str, revision: str | None, writing: bool = False) -> It
         hf_logger.setLevel(level)
     if message is not None:
         token = get_token()
-        if token:
+        if token and len(token) >= 8:
             message = message.replace(token, "***")  # in case a server or library echoes it back
         raise UserError(message)
 
