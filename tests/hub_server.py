@@ -6,6 +6,7 @@ Repos live in a folder as real commits: content-addressed blobs (git blob sha1),
 in the Hub's shape (status, `X-Error-Code`, `X-Error-Message`) so the client raises the errors it raises
 against huggingface.co. What it does not do: LFS or Xet transfers (preupload answers `regular`, so file
 content arrives base64 in the NDJSON commit, as the Hub does for small files), pull requests, pagination.
+The client's agent-harness lookup (`/api/agent-harnesses`, for its user agent) gets an empty registry.
 
 Test helpers: `log` (every request), `tamper`/`add_file` (a new commit made on the server, behind the
 client's back), `drop` (close the socket halfway through the response to matching requests).
