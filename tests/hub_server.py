@@ -17,6 +17,7 @@ from __future__ import annotations
 import base64
 import hashlib
 import json
+import os
 import re
 import socket
 import threading
@@ -64,7 +65,10 @@ class Store:
         return json.loads((self._dir(repo_id) / "repo.json").read_text())
 
     def _save_repo(self, repo_id: str, data: dict[str, Any]) -> None:
-        (self._dir(repo_id) / "repo.json").write_text(json.dumps(data, indent=1))
+        path = self._dir(repo_id) / "repo.json"  # replaced whole: a concurrent reader never sees half of it
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(data, indent=1))
+        os.replace(tmp, path)
 
     def create(self, repo_id: str, private: bool) -> None:
         with self.lock:
@@ -277,7 +281,9 @@ class _Handler(BaseHTTPRequestHandler):
             self.hub.log.append(entry)
         try:
             status, headers, payload = self._route(method, segments, query, body)
-        except HubError as e:
+        except Exception as e:  # noqa: BLE001 - a bug here answers 500, as a server would, not a hung client
+            if not isinstance(e, HubError):
+                e = HubError(500, f"test server error: {type(e).__name__}: {e}")
             status, headers = e.status, {"X-Error-Message": e.message, **e.headers}
             if e.code:
                 headers["X-Error-Code"] = e.code

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import pickle
 import re
+import socket
 from pathlib import Path
 
 import numpy as np
@@ -62,7 +63,8 @@ def hub(tmp_path):
 @pytest.fixture
 def cli_env(monkeypatch, tmp_path, hub) -> Path:
     """The environment `run_cli` passes on: our Hub, a fresh HF_HOME (cache, no token file), our token."""
-    for var in ("HF_HUB_OFFLINE", "HF_HUB_CACHE", "HUGGING_FACE_HUB_TOKEN", "HF_HUB_DISABLE_PROGRESS_BARS"):
+    for var in ("HF_HUB_OFFLINE", "HF_HUB_CACHE", "HUGGING_FACE_HUB_TOKEN", "HF_TOKEN_PATH",
+                "HF_HUB_DISABLE_PROGRESS_BARS"):
         monkeypatch.delenv(var, raising=False)
     monkeypatch.setenv("HF_ENDPOINT", hub.url)
     monkeypatch.setenv("HF_HOME", str(tmp_path / "hf-home"))
@@ -237,8 +239,11 @@ def test_failures_give_one_line_and_exit_code_2(tmp_path, monkeypatch, hub, inpr
         hub.drop(r"^/api/models/")
         needles = ("connection to", "dropped")
     else:
-        monkeypatch.setenv("HF_ENDPOINT", "http://127.0.0.1:9")  # the discard port: nothing listens
-        needles = ("cannot connect to http://127.0.0.1:9",)
+        with socket.socket() as s:  # a port nothing listens on
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        monkeypatch.setenv("HF_ENDPOINT", f"http://127.0.0.1:{port}")
+        needles = (f"cannot connect to http://127.0.0.1:{port}",)
     out = tmp_path / "pulled"
     proc = run_cli("zoo", "pull", repo, "--zoo", str(out))
     one_line_error(proc, *needles)
@@ -273,6 +278,27 @@ def test_snapshot_fetches_only_matching_files_at_a_pinned_commit(hub, inproc, zo
     assert zoo_bytes(folder) == {"cartpole-i0-s1.safetensors": zoo_files["cartpole-i0-s1"].read_bytes()}
     hub.tag(REPO, "v1", first)
     assert zoo_hub.snapshot(REPO, "v1", zoo_hub.ZOO_PATTERNS)[1] == first
+
+
+def test_list_files_online_and_from_the_cache(monkeypatch, hub, inproc, zoo_files):
+    from huggingface_hub import constants
+
+    _, commit = zoo_hub.push(entries(zoo_files.values()), REPO)
+    hub.add_file(REPO, "extra/model.pkl", b"not fetched")
+    files, head = zoo_hub.list_files(REPO, None)
+    assert head == hub.head(REPO) != commit
+    assert files == sorted([".gitattributes", "README.md", "extra/model.pkl", *(f"{i}.safetensors" for i in zoo_files)])
+    assert zoo_hub.list_files(REPO, commit) == ([f for f in files if f != "extra/model.pkl"], commit)
+    assert not [p for p in hub.requests() if "/resolve/" in p]  # listing downloads nothing
+    zoo_hub.snapshot(REPO, None, zoo_hub.ZOO_PATTERNS)  # online once: the cache keeps main's file list
+    monkeypatch.setattr(constants, "HF_HUB_OFFLINE", True)
+    hub.clear_log()
+    assert zoo_hub.list_files(REPO, None) == (files, head) == zoo_hub.list_files(REPO, "main")
+    with pytest.raises(UserError, match="has no file list of .* at commit"):
+        zoo_hub.list_files(REPO, commit)  # never fetched
+    with pytest.raises(UserError, match="not in the local Hub cache"):
+        zoo_hub.list_files(REPO, "v2")
+    assert hub.requests() == []
 
 
 def test_pull_returns_the_commit_and_refuses_existing_entries(tmp_path, hub, inproc, zoo_files):
