@@ -290,13 +290,13 @@ def test_list_files_online_and_from_the_cache(monkeypatch, hub, inproc, zoo_file
     assert files == sorted([".gitattributes", "README.md", "extra/model.pkl", *(f"{i}.safetensors" for i in zoo_files)])
     assert zoo_hub.list_files(REPO, commit) == ([f for f in files if f != "extra/model.pkl"], commit)
     assert not [p for p in hub.requests() if "/resolve/" in p]  # listing downloads nothing
-    zoo_hub.snapshot(REPO, None, zoo_hub.ZOO_PATTERNS)  # online once: the cache keeps main's file list
+    zoo_hub.snapshot(REPO, head, zoo_hub.ZOO_PATTERNS)  # as the resolver does: a file list, then the files
     monkeypatch.setattr(constants, "HF_HUB_OFFLINE", True)
     hub.clear_log()
     assert zoo_hub.list_files(REPO, None) == (files, head) == zoo_hub.list_files(REPO, "main")
-    with pytest.raises(UserError, match="has no file list of .* at commit"):
-        zoo_hub.list_files(REPO, commit)  # never fetched
-    with pytest.raises(UserError, match="not in the local Hub cache"):
+    with pytest.raises(UserError, match="HF_HUB_OFFLINE=1 is set"):
+        zoo_hub.list_files(REPO, "0" * 40)  # a commit never seen
+    with pytest.raises(UserError, match="HF_HUB_OFFLINE=1 is set, and .* is not .* in the local Hub cache"):
         zoo_hub.list_files(REPO, "v2")
     assert hub.requests() == []
 

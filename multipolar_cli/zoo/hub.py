@@ -66,19 +66,17 @@ def matching_files(folder: Path, patterns: Sequence[str]) -> list[Path]:
 
 
 def list_files(repo_id: str, revision: str | None) -> tuple[list[str], str]:
-    """The repo's file paths at `revision` (default main) and the commit sha, without downloading any.
+    """The repo's file paths at `revision` (default main) and the commit sha, without downloading any file.
 
-    Online this is one model-info request; with HF_HUB_OFFLINE=1 it is the listing the local Hub cache kept
-    when that commit was last fetched online (by `snapshot` or `pull`)."""
-    from huggingface_hub import HfApi, constants
+    huggingface_hub's snapshot call with no file wanted does it: it resolves the revision, lists the
+    commit's files, and keeps both in the local Hub cache, which is where the answer is read from, online
+    or (HF_HUB_OFFLINE=1) offline. Offline, a revision is known once a file of it was fetched online."""
+    from huggingface_hub import snapshot_download
 
     _check_repo_id(repo_id)
     with _hub_errors(repo_id, revision):
-        if not constants.HF_HUB_OFFLINE:
-            info = HfApi().model_info(repo_id, revision=revision)
-            return sorted(s.rfilename for s in info.siblings or []), info.sha
-        commit = _cached_commit(repo_id, revision)
-        return sorted(f.path for f in _cached_tree(repo_id, commit)), commit
+        commit = Path(snapshot_download(repo_id, revision=revision, allow_patterns=[])).name
+    return sorted(f.path for f in _cached_tree(repo_id, commit)), commit
 
 
 def snapshot(repo_id: str, revision: str | None, patterns: Sequence[str]) -> tuple[Path, str]:
@@ -248,24 +246,6 @@ def _snapshot(repo_id: str, revision: str | None, patterns: Sequence[str]) -> tu
     if sha is not None and commit != sha:
         raise UserError(f"hub: {repo_id} moved to another commit during the pull; pull again")
     return folder, commit, matching_files(folder, patterns)
-
-
-def _cached_commit(repo_id: str, revision: str | None) -> str:
-    """The commit a revision pointed to when the local Hub cache last saw it (offline)."""
-    from huggingface_hub import constants, scan_cache_dir
-
-    revision = revision or "main"
-    if re.fullmatch(r"[0-9a-f]{40}", revision):
-        return revision
-    cache = Path(constants.HF_HUB_CACHE)
-    repos = scan_cache_dir(cache).repos if cache.is_dir() else []
-    for repo in repos:
-        if repo.repo_id == repo_id and repo.repo_type == "model":
-            for ref, rev in repo.refs.items():
-                if ref == revision:
-                    return rev.commit_hash
-    raise UserError(f"hub: HF_HUB_OFFLINE=1 is set, and {repo_id}@{revision} is not in the local Hub cache ({cache}); "
-                    "pull it once online")
 
 
 def _cached_tree(repo_id: str, commit: str) -> list:
