@@ -165,3 +165,75 @@ def zoo_evaluate(
                   f"{r['random_mean']:.1f} ± {r['random_std']:.1f}")
     out.print(t)
 
+
+
+@zoo_app.command("import-sb3")
+def zoo_import_sb3(
+    model: Annotated[Path, typer.Argument(help="A Stable-Baselines3 model zip (model.save, RL Zoo's <env>.zip).")],
+    env: Annotated[str, typer.Option("--env", help="Environment family it acts in, e.g. cartpole.")],
+    instances_file: Annotated[Optional[Path], typer.Option("--instance", help="Instances file of the dynamics it "
+                                                           "was trained on (with --id).")] = None,
+    instance_id: Annotated[Optional[int], typer.Option("--id", help="Instance id in --instance.")] = None,
+    default_instance: Annotated[bool, typer.Option("--default-instance", help="It was trained on the stock env "
+                                                   "(e.g. gymnasium's CartPole-v1), as RL Zoo models are.")] = False,
+    vecnormalize: Annotated[Optional[Path], typer.Option(
+        "--vecnormalize", help="Its VecNormalize statistics (RL Zoo: vecnormalize.pkl; the Hub: vec_normalize.pkl).")
+    ] = None,
+    activation: Annotated[Optional[str], typer.Option("--activation", help="tanh or relu: overrides what is read "
+                                                      "from the model (or SB3's default).")] = None,
+    zoo_id: Annotated[Optional[str], typer.Option("--zoo-id", help="Zoo id to save it as (default: sb3-<zip name>).")
+                      ] = None,
+    zoo: ZooOpt = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing entry.")] = False,
+) -> None:
+    """Turn an SB3 PPO/A2C/SAC/TD3/DQN model with an MLP policy into a zoo source, running no code from it.
+
+    Reads the policy's weights (torch.load with weights_only=True), the plain JSON of its `data`
+    (never the cloudpickled fields) and the VecNormalize statistics through an allow-list unpickler.
+    The deterministic action path becomes the source: argmax (Discrete), the clipped Gaussian mean
+    (PPO/A2C, Box) or the tanh-squashed mean rescaled to the bounds (SAC, TD3).
+
+    Example: multipolar zoo import-sb3 ppo-CartPole-v1.zip --env cartpole --default-instance --zoo myzoo
+    """
+    import re
+
+    from multipolar_cli.envs import get_family, instances
+    from multipolar_cli.errors import UserError
+    from multipolar_cli.fileio import check_output_dir
+    from multipolar_cli.zoo.sb3 import default_entry_id, import_sb3, nearby_vecnormalize
+    from multipolar_cli.zoo.store import ID_PATTERN, Zoo, load_source
+
+    family = get_family(env)
+    if default_instance == (instances_file is not None):
+        raise UserError("give either --instance FILE --id N (the instance it was trained on) or --default-instance")
+    if (instances_file is None) != (instance_id is None):
+        raise UserError("--instance and --id go together")
+    entry_id = zoo_id if zoo_id is not None else default_entry_id(model)
+    if not re.match(ID_PATTERN, entry_id):
+        raise UserError(f"--zoo-id {entry_id!r}: lowercase letters, digits, '.', '_' and '-', starting with a "
+                        "letter or digit")
+    if instances_file is not None:
+        inst_set = instances.read(instances_file)
+        if inst_set.family != family.name:
+            raise UserError(f"instances file {instances_file} is for env {inst_set.family}, not {family.name}")
+        inst, file_name = inst_set.get(instance_id), instances_file.name
+    else:
+        params = family.default_params()
+        if params is None:
+            raise UserError(f"{family.name} has no stock parameters for --default-instance; "
+                            "give --instance FILE --id N")
+        inst, file_name = instances.Instance(id=-1, params=params), None
+    root = Zoo(zoo).root
+    check_output_dir(root, "--zoo")
+    if vecnormalize is None:
+        for p in nearby_vecnormalize(model):
+            _warn(f"{p} lies beside the model but is not used: pass --vecnormalize {p} if the model was trained "
+                  "with it")
+    path = import_sb3(model, family, inst, root, entry_id, overwrite, vecnormalize, activation, file_name)
+    meta = load_source(path).meta
+    prov = meta.provenance
+    norm = f"normalised with {prov['vecnormalize_file']}" if meta.obs_norm.enabled else "not normalised"
+    err.print(f"imported {meta.algorithm.upper()} model {model.name} as {meta.id}: hidden {meta.architecture.hidden}, "
+              f"activation {meta.architecture.activation} ({prov['activation_from']}), observations {norm}",
+              markup=False, highlight=False, soft_wrap=True)
+    err.print(f"wrote {path}", markup=False, highlight=False, soft_wrap=True)
