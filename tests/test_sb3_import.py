@@ -24,7 +24,7 @@ from torch import nn
 
 from multipolar_cli.envs import get_family, instances
 from multipolar_cli.errors import UserError
-from multipolar_cli.zoo.sb3 import SafeUnpickler, load_sb3, read_sb3_zip, read_vecnormalize
+from multipolar_cli.zoo.sb3 import SafeUnpickler, find_vecnormalize, load_sb3, read_sb3_zip, read_vecnormalize
 from multipolar_cli.zoo.sources import SourceBank
 from multipolar_cli.zoo.store import load_source
 from tests.conftest import run_cli
@@ -101,8 +101,11 @@ def test_ppo_box_with_vecnormalize_and_relu_on_a_sampled_instance(tmp_path):
     model, venv, zip_path, vn_path = train(
         tmp_path, PPO, "lunarlander", 256, params=inst.params, vecnormalize=True, n_steps=64, batch_size=64,
         n_epochs=2, policy_kwargs={"activation_fn": nn.ReLU, "net_arch": [32, 32]})
+    stats = tmp_path / "elsewhere" / "stats.pkl"
+    stats.parent.mkdir()
+    vn_path.rename(stats)
     entry, proc = imported(tmp_path, zip_path, "lunarlander", "--instance", str(inst_file), "--id", "1",
-                           "--vecnormalize", str(vn_path), "--zoo-id", "ll-ppo")
+                           "--vecnormalize", str(stats), "--zoo-id", "ll-ppo")
     raw = observations(8)
     assert np.abs(venv.normalize_obs(raw)).max() == venv.clip_obs  # clipping is exercised
     assert_same_actions(entry, model, raw, venv)
@@ -111,12 +114,20 @@ def test_ppo_box_with_vecnormalize_and_relu_on_a_sampled_instance(tmp_path):
     assert m.instance.id == 1 and m.instance.file == "ll.json" and m.instance.key == inst.key("lunarlander")
     assert m.obs_norm.enabled and m.obs_norm.clip == venv.clip_obs and m.obs_norm.epsilon == venv.epsilon
     np.testing.assert_array_equal(entry.actor.obs_mean, venv.obs_rms.mean)
-    assert m.provenance["vecnormalize_sha256"] == hashlib.sha256(vn_path.read_bytes()).hexdigest()
+    assert m.provenance["vecnormalize_sha256"] == hashlib.sha256(stats.read_bytes()).hexdigest()
     assert "policy_kwargs.activation_fn = ReLU" in proc.stderr
-    # the same model without its statistics acts differently: the file really matters
+    # where RL Zoo puts it (<env>/vecnormalize.pkl beside <env>.zip), the file is found and used
+    (tmp_path / zip_path.stem).mkdir()
+    stats.rename(tmp_path / zip_path.stem / "vecnormalize.pkl")
     (tmp_path / "zoo" / "ll-ppo.safetensors").unlink()
-    plain, proc = imported(tmp_path, zip_path, "lunarlander", "--instance", str(inst_file), "--id", "1")
-    assert f"warning: {vn_path} lies beside the model but is not used" in proc.stderr
+    found, proc = imported(tmp_path, zip_path, "lunarlander", "--instance", str(inst_file), "--id", "1")
+    assert "found beside the model" in proc.stderr
+    np.testing.assert_array_equal(SourceBank([found.actor])(raw), SourceBank([entry.actor])(raw))
+    # and without its statistics the same model acts differently: the file really matters
+    (tmp_path / "zoo" / f"{found.meta.id}.safetensors").unlink()
+    plain, proc = imported(tmp_path, zip_path, "lunarlander", "--instance", str(inst_file), "--id", "1",
+                           "--no-vecnormalize")
+    assert "not normalised (no VecNormalize file)" in proc.stderr
     assert not np.allclose(SourceBank([plain.actor])(raw), SourceBank([entry.actor])(raw), atol=1e-3)
 
 
@@ -324,7 +335,7 @@ def test_activation_override_and_argument_checks(tmp_path):
         assert_refused(run_cli("zoo", "import-sb3", str(zip_path), "--env", "cartpole", "--zoo", zoo, *args), phrase)
 
 
-def test_library_refuses_a_vecnormalize_of_another_shape(tmp_path):
+def test_library_checks_the_vecnormalize_file(tmp_path):
     _, _, zip_path, _ = train(tmp_path, PPO, "cartpole", 64, n_steps=64, batch_size=64, n_epochs=1)
     ac = get_family("acrobot")
     other = VecNormalize(DummyVecEnv([lambda: ac.make(ac.default_params())]))
@@ -332,3 +343,13 @@ def test_library_refuses_a_vecnormalize_of_another_shape(tmp_path):
     cp = get_family("cartpole")
     with pytest.raises(UserError, match="statistics for 6 observations, cartpole observes 4"):
         load_sb3(zip_path, cp, cp.default_params(), vecnormalize=tmp_path / "acrobot.pkl")
+    # beside the model: one is used, two are ambiguous, and --no-vecnormalize ignores them
+    (tmp_path / "vec_normalize.pkl").write_bytes(b"")
+    assert find_vecnormalize(zip_path) == (tmp_path / "vec_normalize.pkl", True)
+    assert find_vecnormalize(zip_path, ignore=True) == (None, False)
+    assert find_vecnormalize(zip_path, tmp_path / "acrobot.pkl") == (tmp_path / "acrobot.pkl", False)
+    (tmp_path / "vecnormalize.pkl").write_bytes(b"")
+    with pytest.raises(UserError, match="several VecNormalize files beside ppo-cartpole.zip"):
+        find_vecnormalize(zip_path)
+    with pytest.raises(UserError, match="exclude each other"):
+        find_vecnormalize(zip_path, tmp_path / "acrobot.pkl", ignore=True)

@@ -166,7 +166,6 @@ def zoo_evaluate(
     out.print(t)
 
 
-
 @zoo_app.command("import-sb3")
 def zoo_import_sb3(
     model: Annotated[Path, typer.Argument(help="A Stable-Baselines3 model zip (model.save, RL Zoo's <env>.zip).")],
@@ -177,8 +176,10 @@ def zoo_import_sb3(
     default_instance: Annotated[bool, typer.Option("--default-instance", help="It was trained on the stock env "
                                                    "(e.g. gymnasium's CartPole-v1), as RL Zoo models are.")] = False,
     vecnormalize: Annotated[Optional[Path], typer.Option(
-        "--vecnormalize", help="Its VecNormalize statistics (RL Zoo: vecnormalize.pkl; the Hub: vec_normalize.pkl).")
-    ] = None,
+        "--vecnormalize", help="Its VecNormalize statistics (default: vecnormalize.pkl or vec_normalize.pkl beside "
+        "the zip or in <zip name>/, where RL Zoo and the Hub put them).")] = None,
+    no_vecnormalize: Annotated[bool, typer.Option("--no-vecnormalize", help="Ignore a VecNormalize file beside "
+                                                  "the zip.")] = False,
     activation: Annotated[Optional[str], typer.Option("--activation", help="tanh or relu: overrides what is read "
                                                       "from the model (or SB3's default).")] = None,
     zoo_id: Annotated[Optional[str], typer.Option("--zoo-id", help="Zoo id to save it as (default: sb3-<zip name>).")
@@ -200,7 +201,7 @@ def zoo_import_sb3(
     from multipolar_cli.envs import get_family, instances
     from multipolar_cli.errors import UserError
     from multipolar_cli.fileio import check_output_dir
-    from multipolar_cli.zoo.sb3 import default_entry_id, import_sb3, nearby_vecnormalize
+    from multipolar_cli.zoo.sb3 import default_entry_id, find_vecnormalize, import_sb3
     from multipolar_cli.zoo.store import ID_PATTERN, Zoo, load_source
 
     family = get_family(env)
@@ -212,27 +213,25 @@ def zoo_import_sb3(
     if not re.match(ID_PATTERN, entry_id):
         raise UserError(f"--zoo-id {entry_id!r}: lowercase letters, digits, '.', '_' and '-', starting with a "
                         "letter or digit")
+    inst = file_name = None  # None: the stock env
     if instances_file is not None:
         inst_set = instances.read(instances_file)
         if inst_set.family != family.name:
             raise UserError(f"instances file {instances_file} is for env {inst_set.family}, not {family.name}")
         inst, file_name = inst_set.get(instance_id), instances_file.name
-    else:
-        params = family.default_params()
-        if params is None:
-            raise UserError(f"{family.name} has no stock parameters for --default-instance; "
-                            "give --instance FILE --id N")
-        inst, file_name = instances.Instance(id=-1, params=params), None
     root = Zoo(zoo).root
     check_output_dir(root, "--zoo")
-    if vecnormalize is None:
-        for p in nearby_vecnormalize(model):
-            _warn(f"{p} lies beside the model but is not used: pass --vecnormalize {p} if the model was trained "
-                  "with it")
+    vecnormalize, found = find_vecnormalize(model, vecnormalize, no_vecnormalize)
     path = import_sb3(model, family, inst, root, entry_id, overwrite, vecnormalize, activation, file_name)
     meta = load_source(path).meta
     prov = meta.provenance
-    norm = f"normalised with {prov['vecnormalize_file']}" if meta.obs_norm.enabled else "not normalised"
+    if meta.obs_norm.enabled:
+        norm = f"normalised with {vecnormalize}" + (" (found beside the model; --no-vecnormalize ignores it)"
+                                                     if found else "")
+    elif vecnormalize is not None:
+        norm = f"not normalised ({vecnormalize} has norm_obs=False)"
+    else:
+        norm = "not normalised (no VecNormalize file)"
     err.print(f"imported {meta.algorithm.upper()} model {model.name} as {meta.id}: hidden {meta.architecture.hidden}, "
               f"activation {meta.architecture.activation} ({prov['activation_from']}), observations {norm}",
               markup=False, highlight=False, soft_wrap=True)

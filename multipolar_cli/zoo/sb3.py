@@ -397,11 +397,30 @@ def read_vecnormalize(path: str | Path) -> VecNormStats:
                         norm_obs=bool(norm_obs), sha256=hashlib.sha256(raw).hexdigest(), name=label)
 
 
+VECNORMALIZE_NAMES = ("vecnormalize.pkl", "vec_normalize.pkl")  # RL Zoo's and huggingface_sb3's names
+
+
 def nearby_vecnormalize(zip_path: str | Path) -> list[Path]:
-    """VecNormalize files where RL Zoo and huggingface_sb3 put them beside a model zip."""
+    """VecNormalize files where RL Zoo (`<env>.zip` beside `<env>/vecnormalize.pkl`) and huggingface_sb3
+    (`vec_normalize.pkl` beside the zip) put them."""
     zip_path = Path(zip_path)
     folders = [zip_path.parent, zip_path.parent / zip_path.stem]
-    return [p for d in folders for n in ("vecnormalize.pkl", "vec_normalize.pkl") if (p := d / n).is_file()]
+    return [p for d in folders for n in VECNORMALIZE_NAMES if (p := d / n).is_file()]
+
+
+def find_vecnormalize(zip_path: str | Path, given: Path | None = None,
+                      ignore: bool = False) -> tuple[Path | None, bool]:
+    """The VecNormalize file to use with a model: `given`, else the one beside it (None with `ignore`).
+    Returns (path, found beside the model)."""
+    if given is not None:
+        if ignore:
+            raise UserError("--vecnormalize and --no-vecnormalize exclude each other")
+        return given, False
+    found = [] if ignore else nearby_vecnormalize(zip_path)
+    if len(found) > 1:
+        raise UserError(f"several VecNormalize files beside {Path(zip_path).name} ({', '.join(map(str, found))}): "
+                        "choose one with --vecnormalize")
+    return (found[0], True) if found else (None, False)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -723,13 +742,13 @@ def load_sb3(zip_path: Path, family: EnvFamily, params: dict[str, float], physic
         raise UserError(f"{label}: {e}") from None
     seed = model.data.get("seed")
     steps = model.data.get("num_timesteps")
-    inst = Instance(id=instance_id, params={k: float(v) for k, v in params.items()}, physics=physics)
+    params = {k: float(v) for k, v in params.items()}
+    key = Instance(id=0, params=params, physics=physics).key(family.name)  # the dynamics' identity: no id in it
     meta = {
         "id": entry_id or default_entry_id(zip_path),
         "family": family.name,
         "env_id": family.env_id,
-        "instance": {"id": inst.id, "params": inst.params, "key": inst.key(family.name), "file": instance_file,
-                     "physics": physics},
+        "instance": {"id": instance_id, "params": params, "key": key, "file": instance_file, "physics": physics},
         "algorithm": algo,
         "hyperparameters": hyperparameters(model.data),
         "seed": seed if isinstance(seed, int) and not isinstance(seed, bool) else 0,
@@ -755,9 +774,18 @@ def load_sb3(zip_path: Path, family: EnvFamily, params: dict[str, float], physic
 def import_sb3(zip_path: Path, family: EnvFamily, instance: Any, zoo_dir: str | Path, entry_id: str | None = None,
                overwrite: bool = False, vecnormalize: Path | None = None, activation: str | None = None,
                instance_file: str | None = None) -> Path:
-    """`load_sb3` for an `envs.instances.Instance`, saved into `zoo_dir` as one zoo entry."""
+    """`load_sb3` saved into `zoo_dir` as one zoo entry. `instance`: an `envs.instances.Instance` (of
+    `instance_file`), or None for the stock env (`family.default_params()`, recorded as instance -1)."""
     from multipolar_cli.zoo.store import save_source
 
-    actor, meta = load_sb3(zip_path, family, instance.params, instance.physics, vecnormalize, activation,
-                           instance_id=instance.id, instance_file=instance_file, entry_id=entry_id)
+    if instance is None:
+        params = family.default_params()
+        if params is None:
+            raise UserError(f"{family.name} has no stock parameters to import a model on; give the instance it "
+                            "was trained on (--instance FILE --id N)")
+        inst_id, physics, instance_file = -1, DEFAULT_PHYSICS, None
+    else:
+        params, inst_id, physics = instance.params, instance.id, instance.physics
+    actor, meta = load_sb3(zip_path, family, params, physics, vecnormalize, activation, instance_id=inst_id,
+                           instance_file=instance_file, entry_id=entry_id)
     return save_source(zoo_dir, actor, meta, overwrite=overwrite)
