@@ -235,7 +235,7 @@ def test_space_mismatch_is_refused(transfer_args, tiny_zoo, tmp_path):
     q2 = zoo / "cartpole-i2-s1.safetensors"
     rewrite(q2, mutate_meta=lambda m: m["action_space"].update(n=3), mutate_tensors=three_actions, keep_hash=False)
     assert_user_error(run_cli(*transfer_args(**{"--zoo": str(zoo), "--sources": "cartpole-i2-s1"})),
-                      "different action space")
+                      "acts in Discrete(3), the env takes Discrete(2)")
     assert not (tmp_path / "runs").exists()
 
 

@@ -24,7 +24,7 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-zoo_app = typer.Typer(help="Inspect the zoo of source policies.\n\nExample: multipolar zoo list --env cartpole",
+zoo_app = typer.Typer(help="The zoo of source policies: inspect, import (files, SB3 models), share on the Hugging Face Hub.\n\nExample: multipolar zoo list --env cartpole",
                       no_args_is_help=True)
 app.add_typer(zoo_app, name="zoo")
 

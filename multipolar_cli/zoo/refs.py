@@ -168,8 +168,7 @@ def _resolve_hf(ref: str, zoo: Zoo, family: Any) -> list[Source]:
     # statistics (read by an allow-list unpickler); nothing else
     norm = [n for n in VECNORMALIZE_NAMES if n in files][:1]
     folder, commit = hub.snapshot(repo, commit, [zips[0], *norm])
-    src = _resolve_sb3(ref, folder / zips[0], family, vecnormalize=folder / norm[0] if norm else None,
-                       entry_id=_sb3_id(Path(zips[0]).stem))
+    src = _resolve_sb3(ref, folder / zips[0], family, vecnormalize=folder / norm[0] if norm else None)
     return [Source(ref=ref, pinned=f"hf:{repo}/{Path(zips[0]).stem}@{commit}", kind="hf", meta=src.meta,
                    actor=src.actor, provenance={**src.provenance, "repo": repo, "commit": commit})]
 
@@ -178,28 +177,22 @@ def _resolve_hf(ref: str, zoo: Zoo, family: Any) -> list[Source]:
 # Stable-Baselines3 models
 
 
-def _sb3_id(stem: str) -> str:
-    return "sb3-" + re.sub(r"[^a-z0-9_.-]+", "-", stem.lower()).strip("-.")[:120]
-
-
-def _resolve_sb3(ref: str, path: Path, family: Any, vecnormalize: Path | None = None,
-                 entry_id: str | None = None) -> Source:
-    from multipolar_cli.zoo.sb3 import load_sb3
+def _resolve_sb3(ref: str, path: Path, family: Any, vecnormalize: Path | None = None) -> Source:
+    from multipolar_cli.zoo.sb3 import default_entry_id, find_vecnormalize, load_sb3
 
     if family is None:
         raise UserError(f"source reference {ref!r}: an SB3 model needs the target's env to be known")
     path = path.absolute()
     if not path.is_file():
         raise UserError(f"source reference {ref!r}: {path} does not exist")
-    if vecnormalize is None:
-        vecnormalize = next((path.parent / n for n in VECNORMALIZE_NAMES if (path.parent / n).is_file()), None)
+    if vecnormalize is None:  # where RL Zoo and huggingface_sb3 put it, as `zoo import-sb3` looks
+        vecnormalize, _ = find_vecnormalize(path)
     params = family.default_params()
     if params is None:
         raise UserError(f"source reference {ref!r}: {family.name} has no stock instance to take an SB3 model from; "
                         f"import it with `multipolar zoo import-sb3 --instance FILE --id N`")
     actor, meta = load_sb3(path, family, params, DEFAULT_PHYSICS, vecnormalize)
-    meta = {**meta, "id": entry_id or _sb3_id(path.stem)}
-    validated = _validated(actor, meta)
+    validated = _validated(actor, {**meta, "id": meta.get("id") or default_entry_id(path)})
     return Source(ref=ref, pinned=f"sb3:{path}", kind="sb3", meta=validated, actor=actor,
                   provenance=dict(validated.provenance))
 
