@@ -89,23 +89,6 @@ def zoo_import(
         err.print(f"imported {dest}")
 
 
-@zoo_app.command("upgrade")
-def zoo_upgrade(
-    files: Annotated[list[Path], typer.Argument(help="Zoo files in format 1 (multipolar 0.1) to rewrite in place.")],
-) -> None:
-    """Re-hash format-1 zoo files (multipolar 0.1) as format 2, whose hash covers all metadata.
-
-    Format 1 hashed only the weights and the fields that change actions: upgrade only files you
-    made or trust, since their other metadata (e.g. final return, instance) cannot be checked.
-
-    Example: multipolar zoo upgrade myzoo/*.safetensors
-    """
-    from multipolar_cli.zoo.store import upgrade_v1
-
-    for f in files:
-        err.print(f"upgraded {upgrade_v1(f)}")
-
-
 @zoo_app.command("evaluate")
 def zoo_evaluate(
     entry_ids: Annotated[str, typer.Argument(help="Source reference(s): a or a,b,c (zoo ids, files, hf:, sb3:, "

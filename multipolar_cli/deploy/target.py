@@ -87,6 +87,32 @@ def policy_forward(policy: BasePolicy, obs: th.Tensor | dict[str, th.Tensor]) ->
     return policy.action_net(policy.mlp_extractor.forward_actor(policy.extract_features(obs)))
 
 
+def upgrade_policy_v1(run_dir: str | Path) -> Path:
+    """Re-hash a run's format-1 policy.safetensors (multipolar 0.1, not hashed) as format 2, in place and
+    atomically, after checking its numbers are finite; on the user's word."""
+    import numpy as np
+    from safetensors.numpy import save_file
+
+    from multipolar_cli.fileio import atomic_write
+
+    path = Path(run_dir) / "policy.safetensors"
+    try:
+        with safe_open(str(path), framework="np") as f:
+            meta = json.loads((f.metadata() or {})["multipolar"])
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except Exception as e:  # noqa: BLE001
+        raise UserError(f"{path} is not a readable target policy ({type(e).__name__})") from None
+    if not isinstance(meta, dict) or meta.get("format") != "multipolar.target" or meta.get("format_version") != 1:
+        raise UserError(f"{path} is not a format-1 target policy")
+    if not all(np.all(np.isfinite(t)) for t in tensors.values()):
+        raise UserError(f"{path} holds NaN or infinite values")
+    body = {**meta, "format_version": 2}
+    body.pop("content_hash", None)
+    header = {"multipolar": json.dumps({**body, "content_hash": tensors_hash(tensors, body)})}
+    atomic_write(path, lambda p: save_file(tensors, str(p), metadata=header))
+    return path
+
+
 def load_target(run_dir: str | Path, zoo: str | Path | None = None) -> Target:
     run_dir = Path(run_dir)
     path = run_dir / "policy.safetensors"
@@ -104,7 +130,7 @@ def load_target(run_dir: str | Path, zoo: str | Path | None = None) -> Target:
         raise UserError(f"{path} is not a multipolar target policy")
     if meta.get("format_version") != 2:
         raise UserError(f"{path} is a target policy of format {meta.get('format_version')} (multipolar 0.1), "
-                        f"whose content is not hashed: train it again with this version")
+                        f"whose content is not hashed: `multipolar upgrade` re-hashes runs you trust")
     if tensors_hash(tensors, meta) != meta.get("content_hash"):
         raise UserError(f"{path}: content hash mismatch, the file was changed or is corrupt")
     bad = [k for k, t in tensors.items() if not bool(th.isfinite(t).all())]

@@ -209,7 +209,7 @@ def _read(path: Path) -> tuple[SourceMeta, dict[str, np.ndarray] | None]:
                 version = None
             if version == 1:
                 raise UserError(f"zoo entry {name}: {path} is in format 1 (multipolar 0.1), whose hash does not "
-                                f"cover its metadata; `multipolar zoo upgrade` re-hashes files you trust")
+                                f"cover its metadata; `multipolar upgrade` re-hashes files you trust")
             try:
                 meta = SourceMeta.model_validate_json(header[META_KEY])
             except ValidationError as e:
@@ -267,10 +267,22 @@ def load_source(path: str | Path, expected_id: str | None = None) -> ZooEntry:
     return ZooEntry(meta=meta, actor=actor, path=path)
 
 
+def needs_upgrade(path: Path) -> str | None:
+    """"source" for a format-1 zoo file, "target" for a format-1 run policy, else None."""
+    try:
+        with safe_open(str(path), framework="np") as f:
+            meta = json.loads((f.metadata() or {}).get(META_KEY, "{}"))
+    except Exception:  # noqa: BLE001 - not ours to upgrade
+        return None
+    if not isinstance(meta, dict) or meta.get("format_version") != 1:
+        return None
+    return {"multipolar.source": "source", "multipolar.target": "target"}.get(meta.get("format"))
+
+
 def upgrade_v1(path: str | Path) -> Path:
     """Rewrite a format-1 zoo file as format 2 in place (atomically): its v1 hash, over the arrays and
     the fields that change actions, must match; the rest of its metadata is taken on trust, which is
-    why only the user can ask for this (`multipolar zoo upgrade`)."""
+    why only the user can ask for this (`multipolar upgrade`)."""
     path = Path(path)
     if not path.is_file():
         raise UserError(f"zoo entry {path.stem}: {path} does not exist")
