@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, ProgressColumn, Task, TextColumn, TimeElapsedColumn
 from rich.text import Text
 
@@ -112,13 +113,14 @@ def _worker_run(index: int, job: Any) -> dict[str, Any]:
 
 def _announce(console: Console, o: Outcome) -> None:
     """One line per finished job: the record that survives in logs where bars do not render."""
+    label = escape(o.label)  # labels and errors are text: "[...]" in them is not markup
     if not o.ok:
-        console.print(f"[red]failed[/red] {o.label}: {o.error}", highlight=False)
+        console.print(f"[red]failed[/red] {label}: {escape(o.error or '')}", highlight=False)
     elif o.result.get("skipped"):
-        console.print(f"[dim]kept[/dim] {o.label} (already complete)", highlight=False)
+        console.print(f"[dim]kept[/dim] {label} (already complete)", highlight=False)
     else:
         r = o.result.get("final_return")
-        console.print(f"[green]done[/green] {o.label}: final return {'n/a' if r is None else f'{r:.1f}'}",
+        console.print(f"[green]done[/green] {label}: final return {'n/a' if r is None else f'{r:.1f}'}",
                       highlight=False)
 
 

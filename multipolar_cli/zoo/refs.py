@@ -31,9 +31,11 @@ from typing import Any
 from multipolar_cli.envs.base import DEFAULT_PHYSICS
 from multipolar_cli.errors import UserError
 from multipolar_cli.zoo.controllers import ENTRY_POINTS, Controller
-from multipolar_cli.zoo.store import ID_PATTERN, SourceMeta, SpaceSpec, Zoo, ZooEntry, complete_meta, load_source
+from multipolar_cli.zoo.store import (ID_PATTERN, V1_FIELDS, SourceMeta, SpaceSpec, Zoo, ZooEntry, actor_tensors,
+                                      complete_meta, content_hash, load_source)
 
-HF_REF = re.compile(r"hf:(?P<repo>[A-Za-z0-9][\w.-]*/[\w.-]+)(?:/(?P<id>[a-z0-9][a-z0-9_.-]*))?(?:@(?P<rev>[\w./-]+))?")
+# the entry's id (a zoo id, or an SB3 zip's stem, which may have capitals) and the revision are optional
+HF_REF = re.compile(r"hf:(?P<repo>[A-Za-z0-9][\w.-]*/[\w.-]+)(?:/(?P<id>[A-Za-z0-9][\w.-]*))?(?:@(?P<rev>[\w./-]+))?")
 PY_REF = re.compile(r"py:(?P<module>[A-Za-z_][\w.]*):(?P<name>[A-Za-z_]\w*)")
 VECNORMALIZE_NAMES = ("vecnormalize.pkl", "vec_normalize.pkl")  # RL Zoo's and huggingface_sb3's names
 
@@ -193,6 +195,10 @@ def _resolve_sb3(ref: str, path: Path, family: Any, vecnormalize: Path | None = 
                         f"import it with `multipolar zoo import-sb3 --instance FILE --id N`")
     actor, meta = load_sb3(path, family, params, DEFAULT_PHYSICS, vecnormalize)
     validated = _validated(actor, {**meta, "id": meta.get("id") or default_entry_id(path)})
+    # read on the fly, it is identified by what it computes (weights, normalisation, spaces), not by
+    # the metadata this version derives around it (creation time, tool version): a run trained with it
+    # still rebuilds it after an upgrade
+    validated = validated.model_copy(update={"content_hash": content_hash(actor_tensors(actor), validated, V1_FIELDS)})
     return Source(ref=ref, pinned=f"sb3:{path}", kind="sb3", meta=validated, actor=actor,
                   provenance=dict(validated.provenance))
 
