@@ -13,9 +13,11 @@ from multipolar_cli.training.runner import set_threads
 set_threads(1)  # as every run of the tool: one torch and one BLAS thread (also for CLI subprocesses)
 
 
-def run_cli(*args: str, cwd: Path | None = None, check: bool = False) -> subprocess.CompletedProcess:
-    """The real console entry point in a fresh interpreter (exit codes, stdout/stderr as users see them)."""
-    env = {**os.environ, "COLUMNS": "200", "PYTHONWARNINGS": "ignore"}
+def run_cli(*args: str, cwd: Path | None = None, check: bool = False,
+            env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    """The real console entry point in a fresh interpreter (exit codes, stdout/stderr as users see them);
+    `env`: variables to set besides the inherited ones."""
+    env = {**os.environ, "COLUMNS": "200", "PYTHONWARNINGS": "ignore", **(env or {})}
     proc = subprocess.run([sys.executable, "-m", "multipolar_cli", *args], cwd=cwd, env=env,
                           capture_output=True, text=True, timeout=600)
     if check and proc.returncode != 0:

@@ -1,4 +1,6 @@
-"""The PyBullet families: every parameter reaches the simulator; instances, temp files and stdout stay clean."""
+"""The PyBullet families: every parameter reaches the simulator; instances, temp files and stdout stay clean.
+
+(That each parameter changes the trajectory is tests/test_envs.py's check, run on every family.)"""
 
 from __future__ import annotations
 
@@ -16,10 +18,10 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from multipolar_cli.envs import bullet
+from multipolar_cli.envs.check import at
 from tests.conftest import run_cli
 
 FAMILIES = {f.name: f for f in (bullet.HOPPER, bullet.ANT, bullet.PENDULUM_SWINGUP)}
-CASES = [(name, p.name) for name, f in FAMILIES.items() for p in f.params]
 
 # The stock envs' own values (friction: the MJCF's, parsed as float32 by Bullet).
 STOCK = {
@@ -29,10 +31,6 @@ STOCK = {
     "pendulum-swingup": {"pole_length": 0.6, "damping": 0.0, "friction": 0.0, "armature": 0.0, "mass": 1.0,
                          "gravity": 9.8},
 }
-
-
-def at(family, frac: float, **override: float) -> dict[str, float]:
-    return {**{p.name: p.low + frac * (p.high - p.low) for p in family.params}, **override}
 
 
 def actions(env: gym.Env, n: int = 40) -> np.ndarray:
@@ -63,18 +61,6 @@ def zero_joints(env: gym.Env) -> None:
 
 def capsule_mass(radius: float, length: float) -> float:
     return 1000.0 * (math.pi * radius**2 * length + 4 / 3 * math.pi * radius**3)  # Bullet's density 1000
-
-
-@pytest.mark.parametrize("family_name,param", CASES)
-def test_each_parameter_changes_the_trajectory(family_name, param):
-    family = FAMILIES[family_name]
-    p = family.param(param)
-    base, changed = at(family, 0.5), at(family, 0.5, **{param: p.low + 0.9 * (p.high - p.low)})
-    env = family.make(base)
-    acts = actions(env)
-    reference = rollout(env, acts)
-    assert not np.allclose(reference, rollout(family.make(changed), acts)), f"{family_name}.{param} has no effect"
-    assert np.array_equal(rollout(family.make(base), acts), reference)
 
 
 @pytest.mark.parametrize("family_name", list(FAMILIES))

@@ -10,74 +10,31 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from multipolar_cli.envs import FAMILIES, get_family
+from multipolar_cli.envs.check import check_family
 from multipolar_cli.errors import UserError
-
-CASES = [(f, p.name) for f in FAMILIES for p in FAMILIES[f].params]
 
 
 def midpoint(family):
     return {p.name: (p.low + p.high) / 2 for p in family.params}
 
 
-def rollout(env: gym.Env, actions, seed: int = 7) -> np.ndarray:
-    obs, _ = env.reset(seed=seed)
-    traj = [obs]
-    for a in actions:
-        obs, _, terminated, truncated, _ = env.step(a)
-        traj.append(obs)
-        if terminated or truncated:
-            break
-    return np.asarray(traj, dtype=np.float64)
-
-
-def fixed_actions(env: gym.Env, n: int = 60, seed: int = 0):
-    space = env.action_space
-    space.seed(seed)
-    return [space.sample() for _ in range(n)]
-
-
-@pytest.mark.parametrize("family_name,param", CASES)
-def test_each_parameter_changes_the_trajectory(family_name, param):
-    family = get_family(family_name)
-    base = midpoint(family)
-    p = family.param(param)
-    changed = {**base, param: p.low + 0.9 * (p.high - p.low)}
-    env_a, env_b = family.make(base), family.make(changed)
-    actions = fixed_actions(env_a)
-    ta, tb = rollout(env_a, actions), rollout(env_b, actions)
-    n = min(len(ta), len(tb))
-    assert n > 3
-    assert not np.allclose(ta[:n], tb[:n]), f"{family_name}.{param} has no effect on the dynamics"
-    # and the same parameters replay exactly
-    assert np.array_equal(rollout(family.make(base), actions), ta)
-
-
 @pytest.mark.parametrize("family_name", list(FAMILIES))
-def test_instances_in_one_process_are_isolated(family_name):
-    family = get_family(family_name)
-    p1 = midpoint(family)
-    p2 = {p.name: p.low + 0.2 * (p.high - p.low) for p in family.params}
-    alone = family.make(p1)
-    actions = fixed_actions(alone)
-    reference = rollout(alone, actions)
-    a, b = family.make(p1), family.make(p2)
-    oa, _ = a.reset(seed=7)
-    b.reset(seed=7)
+def test_each_parameter_changes_the_trajectory(family_name):
+    """What `multipolar envs check` runs: each parameter against the midpoints, same actions and seed;
+    the same parameters replay exactly, also with another instance stepped in between."""
+    result = check_family(get_family(family_name), steps=60)
+    assert len(result.params) == len(get_family(family_name).params)
+    assert not result.no_effect, f"{family_name}: {result.no_effect} have no effect on the dynamics"
+    assert result.deterministic and result.isolated, result
+    assert result.preset_error is None and result.ok
 
-    def step_other() -> None:
-        _, _, tb, trb, _ = b.step(b.action_space.sample())
-        if tb or trb:
-            b.reset()
 
-    traj = [oa]
-    for act in actions:  # interleave: step the other instance around every step
-        step_other()
-        oa, _, term, trunc, _ = a.step(act)
-        traj.append(oa)
-        if term or trunc:
-            break
-        step_other()
-    assert np.array_equal(np.asarray(traj, dtype=np.float64), reference)
+def test_the_check_finds_a_parameter_without_effect():
+    """The authors' CartPole code (physics `original`) never recomputes total_mass: cart_mass does nothing."""
+    result = check_family(get_family("cartpole"), steps=60, physics="original")
+    assert result.no_effect == ["cart_mass"] and not result.ok
+    assert next(p for p in result.params if p.name == "cart_mass").max_obs_diff == 0.0
+    assert all(p.max_obs_diff > 1e-3 for p in result.params if p.name != "cart_mass")
 
 
 def test_class_defaults_untouched():

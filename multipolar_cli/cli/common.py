@@ -9,16 +9,25 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Optional
 
 import typer
-
 from rich.console import Console
+from typer.core import TyperGroup
 
 from multipolar_cli import __version__
 
 if TYPE_CHECKING:
     from multipolar_cli.report.ci_worker import CIWorker
 
+class _PipelineOrder(TyperGroup):
+    """`multipolar --help` lists the commands as they are registered, in pipeline order, but typer puts
+    groups after commands: `envs` (stage 1, a group for `envs check`) goes back first."""
+
+    def list_commands(self, ctx):  # noqa: ANN001, ANN201 - click's signature
+        return sorted(super().list_commands(ctx), key=lambda name: name != "envs")
+
+
 app = typer.Typer(
     name="multipolar",
+    cls=_PipelineOrder,
     help="Transfer RL from a zoo of frozen source policies (MULTIPOLAR, IJCAI 2020).",
     no_args_is_help=True,
     add_completion=False,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -52,15 +53,18 @@ class Physics:
 
 @dataclass(frozen=True)
 class EnvFamily:
-    name: str
-    env_id: str
-    paper_table: str
+    """A family of environments: everything the tool needs, as data. The built-in families and the
+    plugins (`multipolar_cli.envs`: entry points, MULTIPOLAR_ENV_PLUGINS) are the same kind of object."""
+
+    name: str  # as instance files, zoo ids and run folders spell it: lowercase letters, digits, - and _
+    env_id: str  # what gym.make builds, before `apply`
     params: tuple[Param, ...]
     apply: Apply  # the family's physics, named DEFAULT_PHYSICS
     algorithm: str  # "ppo" or "sac"
-    preset: Mapping[str, Any]  # the paper's hyperparameters (reference-facts section 1)
+    preset: Mapping[str, Any]  # its hyperparameters (the paper's for the built-ins; reference-facts section 1)
+    paper_table: str = ""  # where the paper lists the parameters, for the built-ins
     make_kwargs: Mapping[str, Any] = field(default_factory=dict)
-    notes: str = ""
+    notes: str = ""  # e.g. how a parameter reaches the simulator, or what the observations hold
     physics_variants: tuple[Physics, ...] = ()  # besides DEFAULT_PHYSICS
 
     @property
@@ -121,3 +125,68 @@ def check_value(p: Param, value: float, what: str = "value") -> None:
     if below or value > p.valid_high:
         lo = "[" if p.valid_low_inclusive else "("
         raise UserError(f"{p.name}: {what} {value} is outside the admissible {lo}{p.valid_low}, {p.valid_high}]")
+
+
+NAME_PATTERN = r"[a-z0-9][a-z0-9_-]{0,63}"  # a family's or physics' name: part of zoo ids and run folder names
+PARAM_PATTERN = r"[A-Za-z_][A-Za-z0-9_]{0,63}"  # a parameter's: a JSON key and `--range name=low:high`
+ALGORITHMS = ("ppo", "sac")
+
+
+def validate_family(family: object, name: str | None = None) -> EnvFamily:
+    """`family` if it is a well-formed EnvFamily (registered as `name`), else ValueError with one line.
+
+    What can be checked without building an env or importing torch: the preset's own validation
+    is `training.config.resolve`'s, and whether the parameters reach the dynamics is `envs.check`'s.
+    """
+    if not isinstance(family, EnvFamily):
+        raise ValueError(f"is a {type(family).__name__}, not a multipolar_cli.envs.EnvFamily")
+    f = family
+    if not isinstance(f.name, str) or not re.fullmatch(NAME_PATTERN, f.name):
+        raise ValueError(f"name {f.name!r} is not lowercase letters, digits, - and _ (at most 64)")
+    if name is not None and f.name != name:
+        raise ValueError(f"the family is named {f.name!r}, but registered as {name!r}")
+    if not isinstance(f.env_id, str) or not f.env_id:
+        raise ValueError(f"env_id {f.env_id!r} is not a gymnasium id")
+    for what, fn in (("apply", f.apply), *((f"physics {v.name!r} apply", getattr(v, "apply", None))
+                                           for v in f.physics_variants)):
+        if not callable(fn):
+            raise ValueError(f"{what} is not a function (env, params) -> env")
+    if f.algorithm not in ALGORITHMS:
+        raise ValueError(f"algorithm {f.algorithm!r} is not one of {', '.join(ALGORITHMS)}")
+    if not isinstance(f.preset, Mapping) or f.preset.get("algorithm") != f.algorithm:
+        raise ValueError(f"preset must be a mapping whose algorithm is {f.algorithm!r}")
+    if not isinstance(f.make_kwargs, Mapping):
+        raise ValueError("make_kwargs must be a mapping")
+    if not isinstance(f.params, (tuple, list)) or not f.params:
+        raise ValueError("params must be a non-empty tuple of Param")
+    seen: set[str] = set()
+    for p in f.params:
+        if not isinstance(p, Param):
+            raise ValueError(f"params holds a {type(p).__name__}, not a Param")
+        if not isinstance(p.name, str) or not re.fullmatch(PARAM_PATTERN, p.name):
+            raise ValueError(f"parameter name {p.name!r} is not an identifier")
+        if p.name in seen:
+            raise ValueError(f"parameter {p.name!r} is listed twice")
+        seen.add(p.name)
+        numbers = {"low": p.low, "high": p.high, "valid_low": p.valid_low, "valid_high": p.valid_high,
+                   **({} if p.default is None else {"default": p.default})}
+        for key, value in numbers.items():
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
+                raise ValueError(f"parameter {p.name}: {key} {value!r} is not a number")
+        if not p.low <= p.high:
+            raise ValueError(f"parameter {p.name}: low {p.low} exceeds high {p.high}")
+        try:
+            check_value(p, p.low, "low bound")
+            check_value(p, p.high, "high bound")
+            if p.default is not None:
+                check_value(p, p.default, "default")
+        except UserError as e:
+            raise ValueError(f"parameter {e}") from None
+    physics = [DEFAULT_PHYSICS]
+    for v in f.physics_variants:
+        if not isinstance(v, Physics) or not isinstance(v.name, str) or not re.fullmatch(NAME_PATTERN, v.name):
+            raise ValueError(f"physics variant {getattr(v, 'name', v)!r} is not a Physics with a lowercase name")
+        if v.name in physics:
+            raise ValueError(f"physics {v.name!r} is listed twice (or is the default's name)")
+        physics.append(v.name)
+    return f

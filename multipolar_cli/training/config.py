@@ -195,12 +195,25 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
     return {k: _numbers(v) for k, v in data.items()}
 
 
+def check_preset(family: EnvFamily) -> TrainConfig:
+    """The family's own preset, validated alone: one that fails is the family's fault, so the error
+    names where the family came from (a plugin's package), not the user's overrides."""
+    model = PPOConfig if family.algorithm == "ppo" else SACConfig
+    try:
+        return model.model_validate(dict(family.preset))
+    except ValidationError as e:
+        from multipolar_cli.envs import FAMILIES
+
+        raise UserError(f"{FAMILIES.describe(family.name)} has an invalid preset: {one_line(e)}") from None
+
+
 def resolve(
     family: EnvFamily,
     overrides: Mapping[str, Any] | None = None,
     timesteps: int | None = None,
 ) -> TrainConfig:
     """The family's paper preset, updated by `overrides`, then by an explicit timestep budget."""
+    check_preset(family)
     data = {**family.preset, **(overrides or {})}
     if timesteps is not None:
         data["timesteps"] = timesteps
