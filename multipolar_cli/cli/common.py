@@ -21,7 +21,7 @@ class _PipelineOrder(TyperGroup):
     """`multipolar --help` lists the commands as they are registered, in pipeline order, but typer puts
     groups after commands: `envs` (stage 1, a group for `envs check`) goes back first."""
 
-    def list_commands(self, ctx):  # noqa: ANN001, ANN201 - click's signature
+    def list_commands(self, ctx):
         return sorted(super().list_commands(ctx), key=lambda name: name != "envs")
 
 

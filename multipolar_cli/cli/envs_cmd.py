@@ -17,7 +17,6 @@ from multipolar_cli.cli.common import (
     out,
 )
 
-
 envs_app = typer.Typer()  # its help is the callback's docstring
 app.add_typer(envs_app, name="envs")
 

@@ -191,7 +191,7 @@ class Registry(Mapping[str, EnvFamily]):
             raise UserError(self._broken[name])
         return self._loaded[name]
 
-    def __contains__(self, name: object) -> bool:  # without importing anything a built-in name needs not
+    def __contains__(self, name: object) -> bool:  # a built-in name is answered without importing a plugin
         regs = self._index()
         if name not in regs or not regs[name].builtin:
             self._resolve_pending()
