@@ -17,6 +17,7 @@ from multipolar_cli import __version__
 if TYPE_CHECKING:
     from multipolar_cli.report.ci_worker import CIWorker
 
+
 class _PipelineOrder(TyperGroup):
     """`multipolar --help` lists the commands as they are registered, in pipeline order, but typer puts
     groups after commands: `envs` (stage 1, a group for `envs check`) goes back first."""
