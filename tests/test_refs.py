@@ -36,7 +36,7 @@ NOT_A_CONTROLLER = 42
 def plugin_path(tmp_path_factory) -> Path:
     """The example controller package, installed for real (pip) into a folder of its own."""
     target = tmp_path_factory.mktemp("plugin")
-    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target",
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--no-index", "--target",
                     str(target), str(EXAMPLE)], check=True, capture_output=True)
     return target
 

@@ -19,7 +19,7 @@ except ImportError:  # pragma: no cover
     NoArgsIsHelpError = ()
 
 # in pipeline order: `multipolar --help` lists the commands as they are imported
-from multipolar_cli.cli import envs_cmd, zoo_cmd, train_cmd, report_cmd, deploy_cmd  # noqa: F401, I001
+from multipolar_cli.cli import envs_cmd, zoo_cmd, train_cmd, report_cmd, deploy_cmd, maint_cmd  # noqa: F401, I001
 from multipolar_cli.cli.common import _early_ci, app, err
 
 

@@ -172,64 +172,6 @@ def _clean_debris(runs: Path) -> None:
         err.print(f"removed {len(debris)} unfinished run folder(s) left by killed processes", highlight=False)
 
 
-@app.command("clean")
-def clean(
-    folders: Annotated[list[Path], typer.Argument(help="Runs or zoo folders to clean.")],
-    dry_run: Annotated[bool, typer.Option("--dry-run", help="Only list what would be removed.")] = False,
-    keep_failed: Annotated[bool, typer.Option("--keep-failed", help="Keep failed runs' folders.")] = False,
-) -> None:
-    """Remove what interrupted work left: unfinished `.partial-*` run folders of ended processes,
-    failed runs kept for inspection, and temp files of interrupted writes (older than an hour).
-
-    Example: multipolar clean runs zoo --dry-run
-    """
-    from multipolar_cli.errors import UserError
-    from multipolar_cli.fileio import leftovers, remove
-
-    for f in folders:
-        if not f.is_dir():
-            raise UserError(f"{f} is not a folder")
-    found = [p for f in folders for p in leftovers(f, failed_too=not keep_failed)]
-    for p in found:
-        print(p)
-    if not dry_run:
-        remove(found)
-    err.print(f"{'would remove' if dry_run else 'removed'} {len(found)} leftover(s)", highlight=False)
-
-
-@app.command("upgrade")
-def upgrade(
-    paths: Annotated[list[Path], typer.Argument(help="Zoo files or folders, run folders or folders of runs.")],
-) -> None:
-    """Re-hash files written by multipolar 0.1 (zoo format 1, target policies format 1), whose hashes did
-    not cover all they hold, so that this version verifies them in full.
-
-    Only for files you made or trust: what the old hash did not cover is taken as it is.
-
-    Example: multipolar upgrade myzoo runs/old-sweep
-    """
-    from multipolar_cli.deploy.target import upgrade_policy_v1
-    from multipolar_cli.errors import UserError
-    from multipolar_cli.zoo.store import needs_upgrade, upgrade_v1
-
-    done = 0
-    for root in paths:
-        if not root.exists():
-            raise UserError(f"{root} does not exist")
-        files = [root] if root.is_file() else sorted(root.rglob("*.safetensors"))
-        for f in files:
-            kind = needs_upgrade(f)
-            if kind == "source":
-                upgrade_v1(f)
-            elif kind == "target" and ".partial" not in str(f.parent):
-                upgrade_policy_v1(f.parent)
-            else:
-                continue
-            done += 1
-            err.print(f"upgraded {f}", highlight=False)
-    err.print(f"{done} file(s) upgraded", highlight=False)
-
-
 @app.command("sweep")
 def sweep(
     instances_file: Annotated[Path, typer.Option("--instances", help="Instances JSON holding the targets.")],
