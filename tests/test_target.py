@@ -89,7 +89,7 @@ def test_changed_source_is_refused(tmp_path, rng):
     path = training.run_transfer(job, lambda *a: None)["path"]
     save_source(zoo, random_actor(rng), meta_for(family, {p.name: p.low for p in family.params}, cfg, entry_id="s"),
                 overwrite=True)
-    with pytest.raises(UserError, match="not the one this target was trained with"):
+    with pytest.raises(UserError, match="not the one this run was trained with"):
         load_target(path)
     with pytest.raises(UserError, match="no policy.safetensors"):
         load_target(tmp_path)

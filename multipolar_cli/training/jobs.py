@@ -40,8 +40,8 @@ from multipolar_cli.envs.instances import Instance, same_dynamics
 from multipolar_cli.training.policies import MultipolarPolicy, MultipolarSACPolicy
 from multipolar_cli.training.ppo import PPO
 from multipolar_cli.zoo.sources import SourceActions, SourceActor, SourceBank
-from multipolar_cli.zoo.refs import Source, rebuild
-from multipolar_cli.zoo.store import Zoo, check_fits, env_spaces, save_source, tensors_hash
+from multipolar_cli.zoo.refs import Source, rebuild, zoo_sources
+from multipolar_cli.zoo.store import Zoo, ZooEntry, check_fits, env_spaces, save_source, tensors_hash
 
 # ----------------------------------------------------------------------------------------------
 # environments and models
@@ -297,11 +297,13 @@ def run_name(family: str, method: str, k: int, instance_id: int, seed: int, fing
 
 
 def make_transfer_job(family: EnvFamily, target: Instance, method: str, seed: int, cfg: TrainConfig,
-                      entries: Sequence[Source], zoo: Zoo, runs: str | Path,
+                      entries: Sequence[Source | ZooEntry], zoo: Zoo, runs: str | Path,
                       instances_file: str | None = None, overwrite: bool = False,
                       design: dict | None = None) -> TransferJob:
     """`design`: how a sweep chose the sources (e.g. {"name": "4-high", ...}); None for the paper's
-    random sets or sources given by hand. A named design is part of the run's identity."""
+    random sets or sources given by hand. A named design is part of the run's identity.
+    Entries loaded from `zoo` (`ZooEntry`) count as referenced by their zoo ids."""
+    entries = [zoo_sources(zoo, [e])[0] if isinstance(e, ZooEntry) else e for e in entries]
     used = sources_for(method, entries)
     ids = [e.meta.id for e in used]
     hashes = [e.meta.content_hash for e in used]

@@ -69,11 +69,11 @@ _QUEUE: Any = None
 _RUNNING = False  # a worker is inside a job (SIGINT must let it remove its unfinished run folder)
 
 
-def _worker_init(q: Any, threads: int) -> None:
+def _worker_init(q: Any, threads: int, parent: int) -> None:
     global _QUEUE
     _QUEUE = q
+    _die_with_parent(parent)
     set_threads(threads)
-    _die_with_parent()
     signal.signal(signal.SIGINT, _worker_sigint)
 
 
@@ -83,10 +83,12 @@ def _worker_sigint(signum: int, frame: Any) -> None:
     os._exit(130)  # idle: nothing to clean up, and no traceback from the pool's queue wait
 
 
-def _die_with_parent(poll: float = 0.5) -> None:
-    """End this worker when the process that started it is gone (kill -9 of the CLI included): its
+def _die_with_parent(parent: int, poll: float = 0.5) -> None:
+    """End this worker when the process that started it (pid `parent`, passed in: a spawned worker
+    may start after its parent was already killed) is gone, kill -9 of the CLI included: its
     unfinished run folder is left to `clean` (its owner.json names this dead process)."""
-    parent = os.getppid()
+    if os.getppid() != parent:
+        os._exit(1)
 
     def watch() -> None:
         while True:
@@ -191,7 +193,7 @@ def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: C
             drainer = threading.Thread(target=drain, daemon=True)
             drainer.start()
             pool = ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx,
-                                       initializer=_worker_init, initargs=(q, threads))
+                                       initializer=_worker_init, initargs=(q, threads, os.getpid()))
             try:
                 futures = {pool.submit(_worker_run, i, job): i for i, job in enumerate(jobs)}
                 for fut in as_completed(futures):

@@ -126,7 +126,11 @@ def rebuild(records: list[dict[str, Any]], zoo: Zoo, family: Any) -> list[Source
     for r in records:
         kind = r.get("kind", "zoo")  # runs of multipolar 0.1 recorded zoo ids only
         ref = r["id"] if kind == "zoo" else r["pinned"]
-        found = resolve(ref, zoo, family)
+        try:
+            found = resolve(ref, zoo, family)
+        except UserError as e:
+            given = r.get("ref", ref)  # e.g. plugin:NAME, which the user knows, not its pinned py: path
+            raise UserError(f"source {r['id']} ({given}) of this run cannot be loaded again: {e}") from None
         if len(found) != 1 or found[0].meta.content_hash != r["content_hash"]:
             raise UserError(f"source {r['id']} ({ref}) is not the one this run was trained with "
                             f"(its content hash changed)")
