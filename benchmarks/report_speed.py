@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/report_speed.py               # 10,000 runs, 10,000 resamples
     .venv/bin/python benchmarks/report_speed.py --runs 2000 --episodes 500
 
-Synthetic run folders (config.json, status.json, episodes.csv) are written once to a temp folder;
+Synthetic run folders (config.json, episodes.csv + .safetensors, status.json) are written once to a temp folder;
 then the command runs as a user would run it (`python -m multipolar_cli report DIR --at 50000`).
 """
 
@@ -33,11 +33,12 @@ def write_runs(root: Path, n_runs: int, episodes: int, seed: int = 0) -> None:
         cfg = {"name": d.name, "env": "cartpole", "method": method, "k": k, "seed": 1, "target": {"id": i},
                "timesteps": 100_000}
         (d / "config.json").write_text(json.dumps(cfg))
-        (d / "status.json").write_text(json.dumps({"status": "done"}))
         log = EpisodeLog()
         t = np.sort(rng.integers(1, 100_000, size=episodes))
         log.rows = [(int(a), j % 8, float(b), int(abs(b))) for j, (a, b) in enumerate(zip(t, rng.normal(100, 20, episodes)))]
         write_episodes(d, log, cfg, trained_steps=100_000)
+        # written last, as run_transfer does; `report` counts a run only if its files agree with it
+        (d / "status.json").write_text(json.dumps({"status": "done", "timesteps": 100_000, "episodes": episodes}))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -47,7 +48,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resamples", type=int, default=10_000)
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args(argv)
-    from multipolar_cli.report.stats import load_runs, summarize
+    from multipolar_cli.report.runs import load_runs
+    from multipolar_cli.report.stats import summarize
 
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)

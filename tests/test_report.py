@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy import stats
 
 from multipolar_cli.errors import UserError
-from multipolar_cli.report.stats import (Run, bootstrap_ci, load_runs, paired, run_score, summarize, to_csv, to_json,
-                                   to_markdown)
+from multipolar_cli.report.runs import Group, Run, load_runs
+from multipolar_cli.report.stats import bootstrap_ci, paired, run_score, summarize
+from multipolar_cli.report.tables import to_csv, to_json, to_markdown
+from tests.report_helpers import write_run
 
 
 def test_run_score_includes_the_episode_ending_exactly_at_the_cutoff():
@@ -88,24 +91,15 @@ def test_summarize_groups_by_env_method_k(rng):
     assert rows[0]["n_runs"] == 12
     assert rows[2]["mean"] > rows[0]["mean"]
     data = json.loads(to_json(rows))
-    assert set(data[0]) == {"env", "method", "K", "at", "mean", "lo", "hi", "n_runs"}
-    assert to_csv(rows).splitlines()[0] == "env,method,K,at,mean,lo,hi,n_runs"
+    assert list(data[0]) == ["env", "physics", "method", "K", "design", "at", "mean", "lo", "hi", "n_runs"]
+    assert (data[0]["physics"], data[0]["design"]) == ("correct", "random")
+    assert to_csv(rows).splitlines()[0] == "env,physics,method,K,design,at,mean,lo,hi,n_runs"
     md = to_markdown(rows)
     assert "multipolar (K=4)" in md and "| 50,000 | 100,000 |" in md
 
 
 def _write_run(root, name, rows, method="multipolar", k=4):
-    from multipolar_cli.training.callbacks import EpisodeLog
-    from multipolar_cli.training.jobs import write_episodes
-
-    d = root / name
-    d.mkdir(parents=True)
-    cfg = {"name": name, "env": "cartpole", "method": method, "k": k, "seed": 1, "target": {"id": 3}}
-    (d / "config.json").write_text(json.dumps(cfg))
-    log = EpisodeLog()
-    log.rows = rows
-    write_episodes(d, log, cfg, trained_steps=100_000)
-    return d
+    return write_run(root, name, rows, method=method, k=k, target=3)
 
 
 def test_binary_and_csv_episode_logs_agree(tmp_path):
@@ -124,10 +118,10 @@ def test_unreadable_runs_are_reported_not_hidden(tmp_path):
     _write_run(tmp_path, "good", [(8, 0, 1.0, 8)])
     bad = _write_run(tmp_path, "bad", [(8, 0, 1.0, 8)])
     (bad / "episodes.safetensors").write_bytes(b"junk")
-    unreadable: list[str] = []
-    runs = load_runs(tmp_path, unreadable)
+    skipped = []
+    runs = load_runs(tmp_path, skipped)
     assert [r.name for r in runs] == ["good"]
-    assert len(unreadable) == 1 and "bad" in unreadable[0]
+    assert len(skipped) == 1 and skipped[0].path.endswith("bad") and skipped[0].reason == "unreadable run files"
 
 
 def test_load_runs_errors(tmp_path):
@@ -149,7 +143,7 @@ def test_learning_curves_bin_means_and_standard_errors():
     np.testing.assert_allclose(binned_returns(b, edges), [5.0, 20.0])
     centres, curves = learning_curves([a, b], bins=2, max_steps=100)
     np.testing.assert_allclose(centres, [25.0, 75.0])
-    mean, se, n = curves[("cartpole", "mlp", 0)]
+    mean, se, n = curves[Group("cartpole", "correct", "mlp", 0, "random")]
     np.testing.assert_allclose(mean, [3.5, 15.0])
     np.testing.assert_allclose(se, [np.std([2, 5], ddof=1) / np.sqrt(2), np.std([10, 20], ddof=1) / np.sqrt(2)])
     np.testing.assert_array_equal(n, [2, 2])
@@ -163,19 +157,11 @@ def test_plot_is_written(tmp_path, rng):
 
 
 def test_budgets_beyond_a_run_are_not_scored_and_mixed_configs_are_flagged(tmp_path):
-    from multipolar_cli.training.callbacks import EpisodeLog
     from multipolar_cli.report.stats import mixed_groups
-    from multipolar_cli.training.jobs import write_episodes
 
     for name, steps in (("short", 50_000), ("long", 100_000)):
-        d = tmp_path / name
-        d.mkdir()
-        cfg = {"name": name, "env": "cartpole", "method": "mlp", "k": 0, "seed": 1, "target": {"id": 1},
-               "hyperparameters": {"timesteps": steps}}
-        (d / "config.json").write_text(json.dumps(cfg))
-        log = EpisodeLog()
-        log.rows = [(t, 0, float(t) / 1000, 10) for t in range(10_000, steps + 1, 10_000)]
-        write_episodes(d, log, cfg, trained_steps=steps)
+        write_run(tmp_path, name, [(t, 0, float(t) / 1000, 10) for t in range(10_000, steps + 1, 10_000)],
+                  method="mlp", k=0, target=1, trained_steps=steps, hyperparameters={"timesteps": steps})
     runs = load_runs(tmp_path)
     rows = {r["at"]: r for r in summarize(runs, [50_000, 100_000])}
     assert rows[50_000]["n_runs"] == 2
@@ -235,15 +221,14 @@ def test_default_budgets_cover_every_budget_of_an_env_and_old_runs(tmp_path):
     from multipolar_cli.training.jobs import write_episodes
 
     for name, method, steps in (("a", "mlp", 30_000), ("b", "multipolar", 100_000), ("old", "rpl", 60_000)):
-        d = tmp_path / name
-        d.mkdir()
-        cfg = {"name": name, "env": "cartpole", "method": method, "k": 1, "seed": 1, "target": {"id": 1},
-               "timesteps": steps}
-        (d / "config.json").write_text(json.dumps(cfg))
-        log = EpisodeLog()
-        log.rows = [(t, 0, 1.0, 10) for t in range(1_000, steps + 1, 1_000)]
+        rows = [(t, 0, 1.0, 10) for t in range(1_000, steps + 1, 1_000)]
         # PPO trains whole rollouts: past the budget
-        write_episodes(d, log, cfg if name != "old" else {**cfg, "timesteps": None}, trained_steps=steps + 96)
+        d = write_run(tmp_path, name, rows, method=method, k=1, target=1, budget=steps, trained_steps=steps + 96)
+        if name == "old":  # its episodes.safetensors does not record the budget
+            log = EpisodeLog()
+            log.rows = rows
+            cfg = json.loads((d / "config.json").read_text())
+            write_episodes(d, log, {**cfg, "timesteps": None}, trained_steps=steps + 96)
     rows = summarize(load_runs(tmp_path), n_resamples=1000)
     scored = {(r["method"], r["at"]): r["n_runs"] for r in rows}
     assert sorted({at for _, at in scored}) == [15_000, 30_000, 50_000, 60_000, 100_000]
@@ -270,10 +255,130 @@ def test_paired_differences_match_the_same_target_and_seed(rng):
     lo, hi = unpaired["multipolar"]["lo"], unpaired["multipolar"]["hi"]
     assert hi - lo > 100  # the same data unpaired: the spread of the targets dominates
     assert "11/12 won" in to_markdown([row]) and "| pairs |" in to_markdown([row])
-    assert to_csv([row]).splitlines()[0] == "env,method,K,baseline,at,mean_diff,lo,hi,wins,n_pairs"
-    with pytest.raises(UserError, match="several mlp runs"):
-        paired(runs + [Run("dup", "cartpole", "mlp", 0, 1, 0, np.array([10.0]), np.array([1.0]))], "mlp", [30])
+    assert to_csv([row]).splitlines()[0] == "env,physics,method,K,design,baseline,at,mean_diff,lo,hi,wins,n_pairs"
     with pytest.raises(UserError, match="no rpl runs"):
         paired(runs, "rpl", [30])
     with pytest.raises(UserError, match="no runs of another method"):
         paired([r for r in runs if r.method == "mlp"], "mlp", [30])
+
+
+# ----------------------------------------------------------------------------------------------
+# trust: a run counts only when its status says it finished and its files agree with it
+
+
+def _episodes(n=10, step=100):
+    return [(t, 0, float(t) / 10, 10) for t in range(step, step * n + 1, step)]
+
+
+def _damage(root):
+    """Good runs and damaged ones, each damaged in one way: {name: the reason it is skipped for}."""
+    for i in range(3):
+        for method, k in (("mlp", 0), ("multipolar", 4)):
+            write_run(root, f"good-{method}-{i}", _episodes(), method=method, k=k, target=i, trained_steps=1000)
+    write_run(root, "good-empty", [], target=7, trained_steps=1000)  # no episode ever ended: zero episodes
+    csv_only_empty = write_run(root, "good-empty-csv", [], target=8, trained_steps=1000)
+    (csv_only_empty / "episodes.safetensors").unlink()
+    (csv_only_empty / "episodes.csv").write_text("")  # not even a header
+    bad: dict[str, str] = {}
+
+    def run(name, reason):
+        bad[name] = reason
+        return write_run(root, name, _episodes(), target=5, trained_steps=1000)
+
+    d = run("csv-cut-on-a-row", "episode count disagrees with status.json")  # the file scored: CSV only
+    (d / "episodes.safetensors").unlink()
+    (d / "episodes.csv").write_text("".join((d / "episodes.csv").read_text().splitlines(True)[:-3]))
+    d = run("csv-copy-cut-on-a-row", "episode count disagrees with status.json")  # beside a whole safetensors
+    (d / "episodes.csv").write_text("".join((d / "episodes.csv").read_text().splitlines(True)[:-1]))
+    d = run("csv-cut-mid-row", "episodes.csv damaged")
+    (d / "episodes.safetensors").unlink()
+    (d / "episodes.csv").write_text((d / "episodes.csv").read_text()[:-4])
+    d = run("csv-empty", "episode count disagrees with status.json")
+    (d / "episodes.safetensors").unlink()
+    (d / "episodes.csv").write_text("")
+    for name, status in (("failed", "failed"), ("running", "running")):
+        d = run(name, f"status {status}")
+        (d / "status.json").write_text(json.dumps({"status": status, "error": "boom"}))
+    (run("no-status", "no status.json") / "status.json").unlink()
+    (run("status-junk", "status.json is not valid JSON") / "status.json").write_text('{"status": "do')
+    (run("status-list", "status.json has no status") / "status.json").write_text("[1, 2]")
+    (run("no-config", "no config.json") / "config.json").unlink()
+    d = run("no-episodes", "no episodes file")
+    (d / "episodes.csv").unlink()
+    (d / "episodes.safetensors").unlink()
+    (run("junk-episodes", "unreadable run files") / "episodes.safetensors").write_bytes(b"\x00" * 40)
+    d = run("count-flipped", "episode count disagrees with status.json")
+    (d / "status.json").write_text(json.dumps({"status": "done", "timesteps": 1000, "episodes": 11}))
+    d = run("steps-flipped", "trained steps disagree with status.json")
+    (d / "status.json").write_text(json.dumps({"status": "done", "timesteps": 900, "episodes": 10}))
+    d = run("no-counts", "status.json lacks the episode count or the trained steps")
+    (d / "status.json").write_text(json.dumps({"status": "done"}))
+    d = write_run(root, "late.partial-1a2b3c4d", _episodes(), target=5, trained_steps=1000)
+    (d / "status.json").write_text(json.dumps({"status": "failed", "error": "boom"}))
+    bad["late.partial-1a2b3c4d"] = "unfinished (status failed)"
+    return bad
+
+
+def test_only_runs_whose_files_agree_with_their_status_count(tmp_path):
+    bad = _damage(tmp_path)
+    skipped = []
+    runs = load_runs(tmp_path, skipped)
+    assert sorted(r.name for r in runs) == sorted(
+        [f"good-{m}-{i}" for i in range(3) for m in ("mlp", "multipolar")] + ["good-empty", "good-empty-csv"])
+    assert {Path(s.path).name: s.reason for s in skipped} == bad
+    assert len(skipped) == len(bad)  # each once
+    empty = [r for r in runs if r.name.startswith("good-empty")]
+    assert all(r.timesteps.size == 0 and r.trained_steps == 1000 for r in empty)
+    rows = {(r["method"], r["at"]): r for r in summarize(runs, [1000], n_resamples=500)}
+    assert rows[("multipolar", 1000)]["n_runs"] == 3  # the zero-episode runs are n/a, not zeros
+    assert rows[("mlp", 1000)]["n_runs"] == 3
+
+
+def test_cut_episode_files_are_never_scored_as_whole(tmp_path):
+    rng = np.random.default_rng(5)
+    whole = write_run(tmp_path / "src", "r", _episodes(40), trained_steps=4000)
+    text = (whole / "episodes.csv").read_bytes()
+    for i, cut in enumerate(sorted(rng.choice(len(text), size=30, replace=False))):
+        root = tmp_path / f"cut{i}"
+        d = write_run(root, "r", _episodes(40), trained_steps=4000)
+        (d / "episodes.safetensors").unlink()
+        (d / "episodes.csv").write_bytes(text[:cut])
+        skipped = []
+        with pytest.raises(UserError, match="no finished runs"):
+            load_runs(root, skipped)
+        assert len(skipped) == 1 and skipped[0].reason in ("episode count disagrees with status.json",
+                                                           "episodes.csv damaged"), (cut, skipped)
+        data = (whole / "episodes.safetensors").read_bytes()
+        (d / "episodes.csv").write_bytes(text)
+        (d / "episodes.safetensors").write_bytes(data[:cut % len(data)])  # the binary file cut instead
+        skipped = []
+        with pytest.raises(UserError, match="no finished runs"):
+            load_runs(root, skipped)
+        assert len(skipped) == 1
+    (run,) = load_runs(tmp_path / "src")  # and the whole files count
+    assert run.timesteps.size == 40
+
+
+def test_report_warns_once_per_reason_and_never_crashes(tmp_path):
+    from tests.conftest import run_cli
+
+    bad = _damage(tmp_path)
+    proc = run_cli("report", str(tmp_path), "--at", "500,1000", "--format", "json")
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr
+    rows = json.loads(proc.stdout)
+    assert {(r["method"], r["at"]): r["n_runs"] for r in rows} == {
+        ("mlp", 500): 3, ("mlp", 1000): 3, ("multipolar", 500): 3, ("multipolar", 1000): 3}
+    warnings = [line for line in proc.stderr.splitlines() if line.startswith("warning: skipped")]
+    reasons = sorted(set(bad.values()))
+    assert len(warnings) == len(reasons)
+    for reason in reasons:
+        (line,) = [w for w in warnings if f": {reason}, e.g. " in w]
+        n = sum(v == reason for v in bad.values())
+        assert line.startswith(f"warning: skipped {n} run folder(s): {reason}, e.g. {tmp_path}")
+    # nothing left that counts: one line, exit 2, still no traceback
+    only_bad = tmp_path / "only-bad"
+    write_run(only_bad, "x", _episodes(), trained_steps=1000, status="failed")
+    proc = run_cli("report", str(only_bad))
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert "no finished runs" in proc.stderr and "status failed" in proc.stderr

@@ -275,7 +275,8 @@ def sweep(
 
 
 def _print_runs(outcomes, budget: int) -> None:
-    from multipolar_cli.report.stats import read_episodes, run_score
+    from multipolar_cli.report.runs import read_episodes
+    from multipolar_cli.report.stats import run_score
 
     done = [o.result for o in outcomes if o.ok]
     if not done:

@@ -1,0 +1,312 @@
+"""Run folders as `report` reads them, and the one key that groups them.
+
+A run counts only when its status.json says "done" and the episode file it is scored from agrees
+with it: as many episodes as the status counted, trained for the steps it recorded, none ending
+after them. Every other folder that looks like a run is skipped with its reason, never silently and
+never with a traceback. An episode file with no episodes is a run with zero episodes (n/a at every
+budget).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+from safetensors import SafetensorError, safe_open
+
+from multipolar_cli.errors import UserError
+
+# = multipolar_cli.envs.DEFAULT_PHYSICS, not imported from there: that would import gymnasium
+DEFAULT_PHYSICS = "correct"
+DEFAULT_DESIGN = "random"  # a run's config.json without a "design": source sets drawn at random (the paper's)
+METHOD_ORDER = ["mlp", "rpl", "a2t", "a2t-logits", "multipolar", "multipolar-fixed-agg", "multipolar-no-aux-state"]
+# the paper's env names, in its Table 7 order (our family names as keys)
+PAPER_ENVS = {"cartpole": "CartPole", "acrobot": "Acrobot", "lunarlander": "LunarLander", "hopper": "Hopper",
+              "ant": "Ant", "pendulum-swingup": "InvertedPendulumSwingup"}
+RUN_FILES = frozenset({"config.json", "status.json", "episodes.safetensors", "episodes.csv"})
+
+
+@dataclass
+class Run:
+    name: str
+    env: str
+    method: str
+    k: int
+    seed: int
+    target: int
+    timesteps: np.ndarray  # episode end, in env steps
+    returns: np.ndarray
+    trained_steps: int | None = None  # how far the run trained; a budget beyond it is not scored
+    budget: int | None = None  # the --timesteps it was given
+    config: str | None = None  # digest of its hyperparameters and instances file
+    physics: str = DEFAULT_PHYSICS  # the target's physics ("correct", or e.g. "original" for CartPole)
+    design: str = DEFAULT_DESIGN  # how its source sets were chosen (e.g. "4-high")
+
+
+class Group(NamedTuple):
+    """What runs are pooled by, everywhere in the report: tables, pairing, curves, the paper layout."""
+
+    env: str
+    physics: str
+    method: str
+    k: int
+    design: str
+
+
+def group_key(run: Run) -> Group:
+    return Group(run.env, run.physics, run.method, run.k, run.design)
+
+
+def env_order(env: str, physics: str) -> tuple:
+    """The paper's env order, then other envs by name; the default physics before its variants."""
+    known = list(PAPER_ENVS)
+    return (known.index(env) if env in known else len(known), env, physics != DEFAULT_PHYSICS, physics)
+
+
+def method_order(method: str) -> tuple[int, str]:
+    return (METHOD_ORDER.index(method) if method in METHOD_ORDER else len(METHOD_ORDER), method)
+
+
+def group_order(g: Group) -> tuple:
+    return (*env_order(g.env, g.physics), *method_order(g.method), g.k, g.design != DEFAULT_DESIGN, g.design)
+
+
+def grouped(runs: list[Run]) -> list[tuple[Group, list[Run]]]:
+    """The runs by `group_key`, in the tables' order."""
+    groups: dict[Group, list[Run]] = {}
+    for run in runs:
+        groups.setdefault(group_key(run), []).append(run)
+    return sorted(groups.items(), key=lambda g: group_order(g[0]))
+
+
+def env_label(env: str, physics: str = DEFAULT_PHYSICS, paper: bool = False) -> str:
+    """`cartpole`, or `cartpole (original physics)`: another physics is another env to compare in."""
+    name = PAPER_ENVS.get(env, env) if paper else env
+    return name if physics == DEFAULT_PHYSICS else f"{name} ({physics} physics)"
+
+
+def label(method: str, k: int, design: str = DEFAULT_DESIGN) -> str:
+    """`mlp`, `rpl`, `multipolar (K=4)`, and the design when it is not the default: `multipolar (K=4, 4-high)`."""
+    parts = [] if method in ("mlp", "rpl") else [f"K={k}"]
+    if design != DEFAULT_DESIGN:
+        parts.append(design)
+    return f"{method} ({', '.join(parts)})" if parts else method
+
+
+def group_label(g: Group) -> str:
+    return f"{env_label(g.env, g.physics)} {label(g.method, g.k, g.design)}"
+
+
+# ----------------------------------------------------------------------------------------------
+# reading run folders
+
+
+@dataclass(frozen=True)
+class Skipped:
+    """A folder that looks like a run but does not count. `reason` is shared by the folders skipped
+    for the same reason (the report counts them together); `detail` is this folder's."""
+
+    path: str
+    reason: str
+    detail: str = ""
+
+
+class _Skip(Exception):
+    def __init__(self, reason: str, detail: str = "") -> None:
+        super().__init__(reason)
+        self.reason, self.detail = reason, detail
+
+
+def load_runs(root: str | Path, skipped: list[Skipped] | None = None,
+              duplicates: list[str] | None = None) -> list[Run]:
+    """Every finished run under `root` whose files agree with its status.json.
+
+    Reads each run's status.json and episodes.safetensors (one small file; episodes.csv where there
+    is none). A folder holding any run file but not a counted run (unfinished `.partial-*` folders
+    included) is appended to `skipped` with the reason. A run found twice (the same name: the same
+    everything that determines it, e.g. a copied folder) counts once; the extra copies are listed in
+    `duplicates`.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise UserError(f"runs folder {root} does not exist")
+    runs: list[Run] = []
+    skips: list[Skipped] = []
+
+    def unlistable(e: OSError) -> None:
+        skips.append(Skipped(str(e.filename), "folder cannot be listed", e.strerror or str(e)))
+
+    for dirpath, dirnames, filenames in os.walk(root, onerror=unlistable):  # os.walk: pathlib costs ~40 % more
+        for d in sorted(d for d in dirnames if ".partial" in d):  # built in place until complete
+            skips.append(_unfinished(os.path.join(dirpath, d)))
+        dirnames[:] = sorted(d for d in dirnames if ".partial" not in d)
+        files = RUN_FILES.intersection(filenames)
+        if not files:
+            continue
+        try:
+            runs.append(read_run(dirpath, files))
+        except _Skip as e:
+            skips.append(Skipped(dirpath, e.reason, e.detail))
+        except (OSError, ValueError, KeyError, TypeError, IndexError, AttributeError, SafetensorError) as e:
+            skips.append(Skipped(dirpath, "unreadable run files", f"{type(e).__name__}: {e}"))
+    if skipped is not None:
+        skipped.extend(skips)
+    if not runs:
+        why = f" ({len(skips)} run folder(s) skipped: {', '.join(sorted({s.reason for s in skips}))})" if skips else ""
+        raise UserError(f"no finished runs under {root}{why}")
+    unique: dict[str, Run] = {}
+    for run in runs:
+        if run.name in unique:
+            if duplicates is not None:
+                duplicates.append(run.name)
+        else:
+            unique[run.name] = run
+    return list(unique.values())
+
+
+def _unfinished(path: str) -> Skipped:
+    """A `<name>.partial-*` folder: a run still training, or one that failed (its status says which)."""
+    try:
+        with open(os.path.join(path, "status.json")) as f:
+            status = json.load(f).get("status")
+    except (OSError, ValueError, AttributeError):
+        status = None
+    return Skipped(path, f"unfinished (status {status})" if isinstance(status, str) else "unfinished")
+
+
+def read_run(run_dir: str, files: frozenset[str] | set[str] | None = None) -> Run:
+    """One run folder, checked against its status.json; `_Skip` (with the reason) if it does not count."""
+    files = RUN_FILES.intersection(os.listdir(run_dir)) if files is None else files
+    if "status.json" not in files:
+        raise _Skip("no status.json")
+    try:
+        with open(os.path.join(run_dir, "status.json"), "rb") as f:
+            status = json.loads(f.read())
+    except ValueError as e:
+        raise _Skip("status.json is not valid JSON", str(e)) from None
+    state = status.get("status") if isinstance(status, dict) else None
+    if state != "done":
+        raise _Skip(f"status {state}" if isinstance(state, str) else "status.json has no status",
+                    str(status.get("error", ""))[:200] if isinstance(status, dict) else "")
+    if "config.json" not in files:
+        raise _Skip("no config.json")
+    n_episodes, steps = status.get("episodes"), status.get("timesteps")
+    if not (_is_int(n_episodes) and _is_int(steps)):
+        raise _Skip("status.json lacks the episode count or the trained steps")
+    if "episodes.safetensors" in files:
+        run, scored = _read_binary(run_dir), "episodes.safetensors"
+        if run.trained_steps is None:  # written before episode files recorded it
+            run.trained_steps = steps
+        if "episodes.csv" in files:  # the copy for people must not tell another story
+            rows = _csv_rows(os.path.join(run_dir, "episodes.csv"))
+            if rows < 0:
+                raise _Skip("episodes.csv damaged", "it ends inside a row (cut short?)")
+            _check_count("episodes.csv", rows, n_episodes)
+    elif "episodes.csv" in files:
+        run, scored = _read_text(run_dir, steps), "episodes.csv"
+    else:
+        raise _Skip("no episodes file")
+    _check_count(scored, len(run.timesteps), n_episodes)
+    if run.trained_steps != steps:
+        raise _Skip("trained steps disagree with status.json", f"{scored}: {run.trained_steps}, status.json: {steps}")
+    t = run.timesteps
+    if t.size and (t[-1] > steps or np.any(np.diff(t) < 0) or t[0] < 0):
+        raise _Skip("episode times out of order or after the trained steps", scored)
+    if not np.all(np.isfinite(run.returns)):
+        raise _Skip("non-finite episode returns", scored)
+    return run
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool) and x >= 0
+
+
+def _check_count(file: str, found: int, expected: int) -> None:
+    if found != expected:
+        raise _Skip("episode count disagrees with status.json", f"{file}: {found}, status.json: {expected}")
+
+
+def _read_binary(run_dir: str) -> Run:
+    with safe_open(os.path.join(run_dir, "episodes.safetensors"), framework="np") as f:
+        meta = json.loads(f.metadata()["multipolar"])
+        t, r = f.get_tensor("timestep"), f.get_tensor("return")
+    if t.shape != r.shape or t.ndim != 1:
+        raise ValueError(f"timestep {t.shape} and return {r.shape} columns differ")
+    budget, physics, design = meta.get("budget"), meta.get("physics"), meta.get("design")
+    if budget is None or "physics" not in meta:  # written before the metadata carried them: config.json has them
+        cfg = _read_config(run_dir)
+        budget = budget or cfg.get("timesteps")
+        if "physics" not in meta:
+            physics, design = _physics(cfg), _design(cfg)
+    return Run(name=meta["name"], env=meta["env"], method=meta["method"], k=int(meta["k"]), seed=int(meta["seed"]),
+               target=int(meta["target"]), timesteps=t, returns=r, trained_steps=meta.get("trained_steps"),
+               budget=budget, config=meta.get("config"), physics=str(physics or DEFAULT_PHYSICS),
+               design=str(design or DEFAULT_DESIGN))
+
+
+def _read_config(run_dir: str) -> dict:
+    with open(os.path.join(run_dir, "config.json"), "rb") as f:
+        cfg = json.loads(f.read())
+    if not isinstance(cfg, dict):
+        raise ValueError("config.json is not a JSON object")
+    return cfg
+
+
+def _physics(cfg: dict) -> str:
+    return str((cfg.get("target") or {}).get("physics") or DEFAULT_PHYSICS)
+
+
+def _design(cfg: dict) -> str:
+    design = cfg.get("design")
+    return str((design.get("name") if isinstance(design, dict) else design) or DEFAULT_DESIGN)
+
+
+def _read_text(run_dir: str, trained_steps: int) -> Run:
+    """A run folder with episodes.csv only (e.g. from another tool): keys from config.json, steps from status.json."""
+    from multipolar_cli.training.jobs import config_digest
+
+    cfg = _read_config(run_dir)
+    try:
+        t, r = read_episodes(Path(run_dir) / "episodes.csv")
+    except ValueError as e:
+        raise _Skip("episodes.csv damaged", str(e)) from None
+    return Run(name=cfg["name"], env=cfg["env"], method=cfg["method"], k=int(cfg["k"]), seed=int(cfg["seed"]),
+               target=int(cfg["target"]["id"]), timesteps=t, returns=r, trained_steps=trained_steps,
+               budget=cfg.get("timesteps", trained_steps), config=config_digest(cfg), physics=_physics(cfg),
+               design=_design(cfg))
+
+
+def read_episodes(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """(timesteps, returns) from an episodes.csv; an empty file has no episodes.
+
+    Strict, so that a cut file is not taken for a whole one: every row has every column, and the
+    file ends with a newline (a row cut short does not).
+    """
+    text = Path(path).read_text(encoding="utf-8")
+    if not text:
+        return np.zeros(0), np.zeros(0)
+    if not text.endswith("\n"):
+        raise ValueError("it ends inside a row (cut short?)")
+    rows = list(csv.reader(io.StringIO(text)))
+    header = rows[0]
+    ti, ri = header.index("timestep"), header.index("return")
+    if any(len(row) != len(header) for row in rows[1:]):
+        raise ValueError(f"a row without all {len(header)} columns")
+    return (np.asarray([row[ti] for row in rows[1:]], dtype=np.float64),
+            np.asarray([row[ri] for row in rows[1:]], dtype=np.float64))
+
+
+def _csv_rows(path: str) -> int:
+    """Data rows of an episodes.csv, counted without parsing it (-1 when it ends inside a row)."""
+    with open(path, "rb") as f:
+        data = f.read()
+    if not data:
+        return 0
+    return data.count(b"\n") - 1 if data.endswith(b"\n") else -1
+
