@@ -9,8 +9,14 @@ import pytest
 from PIL import Image
 
 from multipolar_cli.errors import UserError
-from multipolar_cli.report.figures import DPI, plot_learning_curves, plot_source_returns, plot_theta, read_theta, \
-    source_returns
+from multipolar_cli.report.figures import (
+    DPI,
+    plot_learning_curves,
+    plot_source_returns,
+    plot_theta,
+    read_theta,
+    source_returns,
+)
 from multipolar_cli.report.runs import Run
 from multipolar_cli.zoo.store import Zoo
 from tests.conftest import run_cli
@@ -40,7 +46,7 @@ def test_source_histograms_from_the_shipped_zoo(tmp_path):
     metas = Zoo().list()
     pools = source_returns(metas)
     assert ("cartpole", "correct") in pools and ("cartpole", "original") in pools  # another physics, another panel
-    assert list(pools)[0] == ("cartpole", "correct")  # the paper's order
+    assert next(iter(pools)) == ("cartpole", "correct")  # the paper's order
     assert len(pools[("cartpole", "correct")]) == len(Zoo().list("cartpole")) - len(pools[("cartpole", "original")])
     out = plot_source_returns(metas, tmp_path / "sources.png")
     cols = min(3, len(pools))

@@ -288,7 +288,7 @@ def _damage(root):
     d = run("csv-cut-on-a-row", "episode count disagrees with status.json")  # the file scored: CSV only
     (d / "episodes.safetensors").unlink()
     (d / "episodes.csv").write_text("".join((d / "episodes.csv").read_text().splitlines(True)[:-3]))
-    d = run("csv-copy-cut-on-a-row", "episode count disagrees with status.json")  # beside a whole safetensors
+    d = run("csv-copy-cut-on-a-row", "episodes.csv is not the file written")  # beside a whole safetensors
     (d / "episodes.csv").write_text("".join((d / "episodes.csv").read_text().splitlines(True)[:-1]))
     d = run("csv-cut-mid-row", "episodes.csv damaged")
     (d / "episodes.safetensors").unlink()

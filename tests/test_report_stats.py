@@ -10,16 +10,44 @@ import numpy as np
 import pytest
 
 from multipolar_cli.errors import UserError
-from multipolar_cli.report.runs import DEFAULT_PHYSICS, PAPER_ENVS, Group, Run, group_key, label, load_runs
-from multipolar_cli.report.stats import bootstrap_ci, mixed_groups, paired, score_at, summarize
-from multipolar_cli.report.stratified import _resample, improvement_probability, iqm, iqm_ci, poi_ci
-from multipolar_cli.report.tables import paper_label, steps_label, to_csv, to_json, to_markdown, to_paper
+from multipolar_cli.report.runs import (
+    DEFAULT_PHYSICS,
+    PAPER_ENVS,
+    Group,
+    Run,
+    group_key,
+    label,
+    load_runs,
+)
+from multipolar_cli.report.stats import (
+    bootstrap_ci,
+    mixed_groups,
+    paired,
+    score_at,
+    summarize,
+)
+from multipolar_cli.report.stratified import (
+    _resample,
+    improvement_probability,
+    iqm,
+    iqm_ci,
+    poi_ci,
+)
+from multipolar_cli.report.tables import (
+    paper_label,
+    steps_label,
+    to_csv,
+    to_json,
+    to_markdown,
+    to_paper,
+)
 from tests.conftest import run_cli
 from tests.report_helpers import write_run
 
 
 def test_names_agree_with_the_env_registry():
-    from multipolar_cli.envs import BUILTIN, DEFAULT_PHYSICS as ENVS_DEFAULT
+    from multipolar_cli.envs import BUILTIN
+    from multipolar_cli.envs import DEFAULT_PHYSICS as ENVS_DEFAULT
 
     assert DEFAULT_PHYSICS == ENVS_DEFAULT
     assert list(PAPER_ENVS) == list(BUILTIN)
@@ -50,18 +78,19 @@ def test_iqm_and_probability_of_improvement_are_rliables(rng):
 
 
 def test_stratified_bootstrap_cis_match_rliables(rng):
-    from rliable import library as rly, metrics
+    from rliable import library as rly
+    from rliable import metrics
 
     x, y = rng.normal(10, 3, size=(10, 6)), rng.normal(9, 3, size=(8, 3))
     np.random.seed(0)  # rliable draws from numpy's global generator
     _, ref = rly.get_interval_estimates({"x": x}, lambda s: np.array([metrics.aggregate_iqm(s)]), reps=3000)
-    m, lo, hi = iqm_ci(list(x.T), 50_000, seed=2)
+    _, lo, hi = iqm_ci(list(x.T), 50_000, seed=2)
     ref_lo, ref_hi = ref["x"][:, 0]
     assert abs(lo - ref_lo) < 0.1 * (ref_hi - ref_lo) and abs(hi - ref_hi) < 0.1 * (ref_hi - ref_lo)
     x3 = x[:, :3]
     _, ref = rly.get_interval_estimates({"xy": (x3, y)}, lambda a, b: np.array([metrics.probability_of_improvement(a, b)]),
                                         reps=1000)
-    p, lo, hi = poi_ci(list(x3.T), list(y.T), 50_000, seed=2)
+    _, lo, hi = poi_ci(list(x3.T), list(y.T), 50_000, seed=2)
     ref_lo, ref_hi = ref["xy"][:, 0]
     assert abs(lo - ref_lo) < 0.15 * (ref_hi - ref_lo) and abs(hi - ref_hi) < 0.15 * (ref_hi - ref_lo)
 
@@ -230,6 +259,11 @@ def test_physics_and_design_of_older_episode_files_come_from_config(tmp_path):
     save_file(log.arrays(), str(d / "episodes.safetensors"), metadata={"multipolar": json.dumps(meta)})
     (run,) = load_runs(tmp_path)
     assert (run.physics, run.design) == ("original", "4-low")
+    (d / "episodes.csv").write_text("timestep,env,return,length\n")  # its CSV copy, cut: rows counted
+    skipped = []
+    with pytest.raises(UserError, match="no finished runs"):
+        load_runs(tmp_path, skipped)
+    assert skipped[0].reason == "episode count disagrees with status.json"
 
 
 # ----------------------------------------------------------------------------------------------
@@ -281,7 +315,7 @@ def test_report_stats_in_every_format(tmp_path, rng):
                           target=target, trained_steps=1000)
     args = ["report", str(tmp_path), "--at", "1000", "--stats", "mean,iqm", "--poi", "mlp", "--resamples", "1000"]
     data = json.loads(run_cli(*args, "--format", "json", check=True).stdout)
-    mp = [r for r in data if r["method"] == "multipolar"][0]
+    mp = next(r for r in data if r["method"] == "multipolar")
     assert mp["n_targets"] == 4 and mp["poi_targets"] == 4 and mp["iqm_lo"] <= mp["iqm"] <= mp["iqm_hi"]
     assert 0.5 < mp["poi"] <= 1.0
     assert json.loads(run_cli(*args, "--format", "json", check=True).stdout) == data  # same seed, same CIs

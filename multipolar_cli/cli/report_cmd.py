@@ -111,7 +111,9 @@ def report(
         check_image_path(plot, "--plot")
     # the CIs' process imports scipy.stats (~1 s) while this one reads the runs; main() may have started it
     with _early_ci.pop() if _early_ci else CIWorker() as cis:
-        from multipolar_cli.report import stats as rep  # numpy and safetensors: after the child has started
+        from multipolar_cli.report import (
+            stats as rep,  # numpy and safetensors: after the child has started
+        )
 
         loaded = _load(runs)
         if paired is not None:

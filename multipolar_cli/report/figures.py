@@ -14,7 +14,15 @@ import numpy as np
 
 from multipolar_cli.errors import UserError
 from multipolar_cli.fileio import atomic_write
-from multipolar_cli.report.runs import Group, Run, env_label, env_order, group_key, group_order, label
+from multipolar_cli.report.runs import (
+    Group,
+    Run,
+    env_label,
+    env_order,
+    group_key,
+    group_order,
+    label,
+)
 
 if TYPE_CHECKING:
     from multipolar_cli.zoo.store import SourceMeta

@@ -12,6 +12,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -150,7 +151,7 @@ def load_runs(root: str | Path, skipped: list[Skipped] | None = None,
         if not files:
             continue
         try:
-            runs.append(read_run(dirpath, files))
+            runs.append(_read_run(dirpath, files))
         except _Skip as e:
             skips.append(Skipped(dirpath, e.reason, e.detail))
         except (OSError, ValueError, KeyError, TypeError, IndexError, AttributeError, SafetensorError) as e:
@@ -180,14 +181,13 @@ def _unfinished(path: str) -> Skipped:
     return Skipped(path, f"unfinished (status {status})" if isinstance(status, str) else "unfinished")
 
 
-def read_run(run_dir: str, files: frozenset[str] | set[str] | None = None) -> Run:
+def _read_run(run_dir: str, files: frozenset[str] | set[str] | None = None) -> Run:
     """One run folder, checked against its status.json; `_Skip` (with the reason) if it does not count."""
     files = RUN_FILES.intersection(os.listdir(run_dir)) if files is None else files
     if "status.json" not in files:
         raise _Skip("no status.json")
     try:
-        with open(os.path.join(run_dir, "status.json"), "rb") as f:
-            status = json.loads(f.read())
+        status = json.loads(_read_small(f"{run_dir}/status.json"))
     except ValueError as e:
         raise _Skip("status.json is not valid JSON", str(e)) from None
     state = status.get("status") if isinstance(status, dict) else None
@@ -200,14 +200,12 @@ def read_run(run_dir: str, files: frozenset[str] | set[str] | None = None) -> Ru
     if not (_is_int(n_episodes) and _is_int(steps)):
         raise _Skip("status.json lacks the episode count or the trained steps")
     if "episodes.safetensors" in files:
-        run, scored = _read_binary(run_dir), "episodes.safetensors"
+        run, csv_bytes = _read_binary(run_dir)
+        scored = "episodes.safetensors"
         if run.trained_steps is None:  # written before episode files recorded it
             run.trained_steps = steps
         if "episodes.csv" in files:  # the copy for people must not tell another story
-            rows = _csv_rows(os.path.join(run_dir, "episodes.csv"))
-            if rows < 0:
-                raise _Skip("episodes.csv damaged", "it ends inside a row (cut short?)")
-            _check_count("episodes.csv", rows, n_episodes)
+            _check_copy(f"{run_dir}/episodes.csv", csv_bytes, n_episodes)
     elif "episodes.csv" in files:
         run, scored = _read_text(run_dir, steps), "episodes.csv"
     else:
@@ -215,12 +213,37 @@ def read_run(run_dir: str, files: frozenset[str] | set[str] | None = None) -> Ru
     _check_count(scored, len(run.timesteps), n_episodes)
     if run.trained_steps != steps:
         raise _Skip("trained steps disagree with status.json", f"{scored}: {run.trained_steps}, status.json: {steps}")
-    t = run.timesteps
-    if t.size and (t[-1] > steps or np.any(np.diff(t) < 0) or t[0] < 0):
-        raise _Skip("episode times out of order or after the trained steps", scored)
-    if not np.all(np.isfinite(run.returns)):
+    if run.timesteps.size and run.timesteps[-1] > steps:  # in time order, as written
+        raise _Skip("episodes end after the trained steps", scored)
+    if not math.isfinite(run.returns.sum()):  # a NaN or inf anywhere makes the sum one (one pass, no temporary)
         raise _Skip("non-finite episode returns", scored)
     return run
+
+
+def _read_small(path: str) -> bytes:
+    """A small file's bytes; os.read costs half of open().read() (status.json is read for every run)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        chunks = [os.read(fd, 1 << 16)]
+        while len(chunks[-1]) == 1 << 16:
+            chunks.append(os.read(fd, 1 << 16))
+    finally:
+        os.close(fd)
+    return b"".join(chunks)
+
+
+def _check_copy(path: str, expected_bytes: int | None, n_episodes: int) -> None:
+    """episodes.csv beside the episodes.safetensors scored: its size as written (recorded since format 2),
+    or, for older files, its rows counted."""
+    if expected_bytes is not None:
+        size = os.stat(path).st_size
+        if size != expected_bytes:
+            raise _Skip("episodes.csv is not the file written", f"{size} bytes, {expected_bytes} written")
+        return
+    rows = _csv_rows(path)
+    if rows < 0:
+        raise _Skip("episodes.csv damaged", "it ends inside a row (cut short?)")
+    _check_count("episodes.csv", rows, n_episodes)
 
 
 def _is_int(x: Any) -> bool:
@@ -232,8 +255,9 @@ def _check_count(file: str, found: int, expected: int) -> None:
         raise _Skip("episode count disagrees with status.json", f"{file}: {found}, status.json: {expected}")
 
 
-def _read_binary(run_dir: str) -> Run:
-    with safe_open(os.path.join(run_dir, "episodes.safetensors"), framework="np") as f:
+def _read_binary(run_dir: str) -> tuple[Run, int | None]:
+    """The run from its episodes.safetensors, and the size its episodes.csv was written with."""
+    with safe_open(f"{run_dir}/episodes.safetensors", framework="np") as f:
         meta = json.loads(f.metadata()["multipolar"])
         t, r = f.get_tensor("timestep"), f.get_tensor("return")
     if t.shape != r.shape or t.ndim != 1:
@@ -244,17 +268,18 @@ def _read_binary(run_dir: str) -> Run:
         budget = budget or cfg.get("timesteps")
         if "physics" not in meta:
             physics, design = _physics(cfg), _design(cfg)
-    return Run(name=meta["name"], env=meta["env"], method=meta["method"], k=int(meta["k"]), seed=int(meta["seed"]),
-               target=int(meta["target"]), timesteps=t, returns=r, trained_steps=meta.get("trained_steps"),
-               budget=budget, config=meta.get("config"), physics=str(physics or DEFAULT_PHYSICS),
-               design=str(design or DEFAULT_DESIGN))
+    run = Run(name=meta["name"], env=meta["env"], method=meta["method"], k=int(meta["k"]), seed=int(meta["seed"]),
+              target=int(meta["target"]), timesteps=t, returns=r, trained_steps=meta.get("trained_steps"),
+              budget=budget, config=meta.get("config"), physics=str(physics or DEFAULT_PHYSICS),
+              design=str(design or DEFAULT_DESIGN))
+    return run, meta.get("csv_bytes")
 
 
 def _read_config(run_dir: str) -> dict:
     with open(os.path.join(run_dir, "config.json"), "rb") as f:
         cfg = json.loads(f.read())
     if not isinstance(cfg, dict):
-        raise ValueError("config.json is not a JSON object")
+        raise TypeError("config.json is not a JSON object")
     return cfg
 
 

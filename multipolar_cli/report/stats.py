@@ -21,7 +21,15 @@ from typing import Any
 import numpy as np
 
 from multipolar_cli.errors import UserError
-from multipolar_cli.report.runs import DEFAULT_DESIGN, Group, Run, env_label, group_key, group_label, grouped
+from multipolar_cli.report.runs import (
+    DEFAULT_DESIGN,
+    Group,
+    Run,
+    env_label,
+    group_key,
+    group_label,
+    grouped,
+)
 from multipolar_cli.report.stratified import iqm_ci, poi_ci
 
 STATS = ("mean", "iqm")  # what `summarize` computes per group and budget (the probability of improvement: `poi`)

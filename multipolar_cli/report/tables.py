@@ -15,8 +15,16 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from multipolar_cli.report.runs import (
+    DEFAULT_DESIGN,
+    DEFAULT_PHYSICS,
+    Group,
+    env_label,
+    env_order,
+    group_order,
+    label,
+)
 from multipolar_cli.report.stats import Baseline
-from multipolar_cli.report.runs import DEFAULT_DESIGN, DEFAULT_PHYSICS, Group, env_label, env_order, group_order, label
 
 
 @dataclass(frozen=True)
@@ -209,7 +217,7 @@ def to_paper(rows: Sequence[dict[str, Any]], confidence: float = 0.95) -> str:
         counts = [r[stat.count] for line in grid for r in line if r is not None and r[stat.count]]
         n = "" if not counts else f"; {stat.count_name} per cell: {min(counts)}" + (
             f"-{max(counts)}" if max(counts) > min(counts) else "")
-        lines = [f"| Methods | " + " | ".join(f"{env_label(env, physics, paper=True)} {steps_label(at)}"
+        lines = ["| Methods | " + " | ".join(f"{env_label(env, physics, paper=True)} {steps_label(at)}"
                                                for env, physics, at in columns) + " |",
                  "|---|" + "---|" * len(columns)]
         lines += [f"| {paper_label(*m)} | " + " | ".join(line) + " |" for m, line in zip(methods, text)]

@@ -459,15 +459,17 @@ def config_digest(config: dict) -> str:
 def write_episodes(run_dir: Path, episodes: EpisodeLog, config: dict, trained_steps: int) -> None:
     """episodes.csv for people and spreadsheets; the same columns as episodes.safetensors, whose
     metadata also carries the run's grouping keys, so `report` reads one small binary file per run
-    (format 2 added physics and design; `report` reads format 1 files' from config.json)."""
-    atomic_write_text(run_dir / "episodes.csv", episodes.csv())
+    (format 2 added physics, design and the CSV's size; `report` still reads format 1)."""
+    text = episodes.csv()
+    atomic_write_text(run_dir / "episodes.csv", text)
     design = config.get("design")  # how the run's sources were chosen (absent: drawn at random)
     meta = {"multipolar": json.dumps({"format": "multipolar.episodes", "format_version": 2,
                                       **{k: config[k] for k in RUN_KEYS}, "target": config["target"]["id"],
                                       "trained_steps": trained_steps, "budget": config.get("timesteps"),
                                       "config": config_digest(config),
                                       "physics": config["target"].get("physics", DEFAULT_PHYSICS),
-                                      "design": design.get("name") if isinstance(design, dict) else design})}
+                                      "design": design.get("name") if isinstance(design, dict) else design,
+                                      "csv_bytes": len(text.encode())})}
     atomic_write(run_dir / "episodes.safetensors", lambda p: save_file(episodes.arrays(), str(p), metadata=meta))
 
 
