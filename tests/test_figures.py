@@ -84,6 +84,8 @@ def test_theta_heatmaps_read_the_runs_snapshots(tmp_path):
     ('{"timesteps": [0, 1], "theta_agg": [[[1.0]]]}', "one per timestep"),
     ('{"timesteps": [0, 1], "theta_agg": [[[1.0, 2.0]], [[1.0]]]}', "unreadable"),
     ('{"timesteps": [1, 0], "theta_agg": [[[1.0]], [[1.0]]]}', "not increasing"),
+    ('{"timesteps": [0], "theta_agg": [[]]}', "one per timestep"),
+    ('{"timesteps": [], "theta_agg": []}', "one per timestep"),
 ])
 def test_theta_files_that_are_not_snapshots_are_refused(tmp_path, content, message):
     run = tmp_path / "run"

@@ -290,7 +290,7 @@ def test_paper_format_is_table_7s_layout(rng):
     assert lines[2].split(" | ")[1] == f"{r['mean']:.0f} ({r['lo']:.0f},{r['hi']:.0f})"
     assert all(cell.startswith("**") for cell in lines[5].strip("| ").split(" | ")[1:])  # MULTIPOLAR best everywhere
     assert "**" not in lines[2]
-    assert "pivotal" in lines[-1] and "runs per cell: 5" in lines[-1]
+    assert "pivotal" in lines[-1] and "; n = 5 runs;" in lines[-1]
 
 
 def test_paper_names():

@@ -185,7 +185,7 @@ def read_theta(run_dir: str | Path) -> tuple[np.ndarray, np.ndarray, list[str]]:
         theta = np.asarray(data["theta_agg"], dtype=np.float64)
     except (ValueError, KeyError, TypeError) as e:
         raise UserError(f"{path}: unreadable ({type(e).__name__}: {e})") from None
-    if theta.ndim != 3 or steps.ndim != 1 or len(steps) != len(theta) or not len(steps):
+    if theta.ndim != 3 or steps.ndim != 1 or len(steps) != len(theta) or 0 in theta.shape:
         raise UserError(f"{path}: expected snapshots of K x D matrices, one per timestep "
                         f"(got timesteps {steps.shape}, theta_agg {theta.shape})")
     if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(steps)) and np.all(np.diff(steps) > 0)):

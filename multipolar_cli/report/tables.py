@@ -215,8 +215,8 @@ def to_paper(rows: Sequence[dict[str, Any]], confidence: float = 0.95) -> str:
                     if v == best:
                         text[i][j] = f"**{text[i][j]}**"
         counts = [r[stat.count] for line in grid for r in line if r is not None and r[stat.count]]
-        n = "" if not counts else f"; {stat.count_name} per cell: {min(counts)}" + (
-            f"-{max(counts)}" if max(counts) > min(counts) else "")
+        n = "" if not counts else f"; n = {min(counts)}" + (
+            f"-{max(counts)}" if max(counts) > min(counts) else "") + f" {stat.count_name}"
         lines = ["| Methods | " + " | ".join(f"{env_label(env, physics, paper=True)} {steps_label(at)}"
                                                for env, physics, at in columns) + " |",
                  "|---|" + "---|" * len(columns)]
