@@ -86,6 +86,47 @@ def train_source(
 
 
 
+BackendOpt = Annotated[str, typer.Option("--backend", help="Where runs train: local (a process pool on this "
+                                         "machine) or ray (Ray tasks on a cluster; pip install \"multipolar[ray]\").")]
+AddressOpt = Annotated[Optional[str], typer.Option("--address", help="With --backend ray: the cluster to use "
+                                                   "(HEAD:6379, or auto for the one `ray start` began on this "
+                                                   "machine); default: start a local Ray instance.")]
+CpusPerRunOpt = Annotated[Optional[float], typer.Option("--cpus-per-run", min=0.01, max=1024,
+                                                        help="With --backend ray: CPUs reserved per run "
+                                                        "(default: --threads).")]
+RunJobsOpt = Annotated[Optional[int], typer.Option("-j", "--jobs", min=1, max=256, help="Runs in parallel "
+                                                   "(local: processes, default 1; ray: at most this many "
+                                                   "tasks at once, default as many as the cluster's CPUs allow).")]
+
+
+def _run_targets(plan, backend: str, address: Optional[str], cpus_per_run: Optional[float], jobs: Optional[int],
+                 threads: int):
+    """The plan on the chosen backend: the same Outcome records either way."""
+    if backend == "ray":
+        from multipolar_cli.training import ray_backend
+
+        return ray_backend.run_jobs(plan, workers=jobs, threads=threads, console=err, address=address,
+                                    cpus_per_run=cpus_per_run)
+    from multipolar_cli.training.runner import run_jobs
+
+    return run_jobs(plan, workers=jobs or 1, threads=threads, console=err)
+
+
+def _check_backend(backend: str, address: Optional[str], cpus_per_run: Optional[float]) -> None:
+    """Before any work: an unknown backend, Ray's options without it, or Ray asked for but not
+    installed, is a one-line error."""
+    from multipolar_cli.errors import UserError
+
+    if backend not in ("local", "ray"):
+        raise UserError(f"--backend {backend!r}: expected local or ray")
+    if backend == "local" and (address is not None or cpus_per_run is not None):
+        raise UserError("--address and --cpus-per-run are for --backend ray")
+    if backend == "ray":
+        from multipolar_cli.training.ray_backend import import_ray
+
+        import_ray()
+
+
 def _targets_setup(methods: str, flag: str, instances_file: Path, config: Optional[Path], sets: list[str],
                    timesteps: Optional[int], zoo: Optional[Path]):
     """What `transfer` and `sweep` both check first: methods, instances, hyperparameters, zoo."""
@@ -119,7 +160,7 @@ def transfer(
     seed: Annotated[str, typer.Option("--seed", "--seeds", help="Seed(s): 1 or 1,2,3.")] = "1",
     runs: Annotated[Path, typer.Option("--runs", help="Folder for run folders.")] = Path("runs"),
     zoo: ZooOpt = None,
-    jobs: JobsOpt = 1,
+    jobs: RunJobsOpt = None,
     sets: SetOpt = [],
     config: ConfigOpt = None,
     mix_physics: Annotated[bool, typer.Option("--mix-physics", help="Allow sources trained under another "
@@ -128,6 +169,9 @@ def transfer(
                                                    help="Allow a source trained on the target's instance.")] = False,
     overwrite: OverwriteRunsOpt = False,
     threads: ThreadsOpt = 1,
+    backend: BackendOpt = "local",
+    address: AddressOpt = None,
+    cpus_per_run: CpusPerRunOpt = None,
 ) -> None:
     """Train target agents: every combination of targets x methods x seeds.
 
@@ -138,8 +182,8 @@ def transfer(
     from multipolar_cli.fileio import check_output_dir
     from multipolar_cli.training.jobs import check_sources, make_transfer_job
     from multipolar_cli.zoo.refs import resolve_all
-    from multipolar_cli.training.runner import run_jobs
 
+    _check_backend(backend, address, cpus_per_run)
     methods, inst_set, family, cfg, zoo_obj = _targets_setup(method, "--method", instances_file, config, sets,
                                                              timesteps, zoo)
     source_ids = parse_names(sources, "--sources") if sources is not None else []
@@ -157,7 +201,7 @@ def transfer(
                                               overwrite))
     check_output_dir(runs, "--runs")
     _clean_debris(runs)
-    outcomes = run_jobs(plan, workers=jobs, threads=threads, console=err)
+    outcomes = _run_targets(plan, backend, address, cpus_per_run, jobs, threads)
     _print_runs(outcomes, cfg.timesteps)
     _finish(outcomes)
 
@@ -214,7 +258,7 @@ def sweep(
                                                 "transfer --sources takes them); default: the zoo's entries.")] = None,
     sampling_seed: Annotated[int, typer.Option("--sampling-seed", min=0, max=2**32 - 1,
                                                help="Seed of the source-set draws.")] = 0,
-    jobs: JobsOpt = 1,
+    jobs: RunJobsOpt = None,
     sets: SetOpt = [],
     config: ConfigOpt = None,
     overwrite: OverwriteRunsOpt = False,
@@ -222,10 +266,14 @@ def sweep(
     mix_physics: Annotated[bool, typer.Option("--mix-physics", help="Draw sources trained under any physics, "
                                               "not only the targets'.")] = False,
     threads: ThreadsOpt = 1,
+    backend: BackendOpt = "local",
+    address: AddressOpt = None,
+    cpus_per_run: CpusPerRunOpt = None,
 ) -> None:
     """The paper's protocol: per target, random K-source sets from the zoo x methods x seeds.
 
-    Finished runs are kept, so an interrupted sweep resumes where it stopped.
+    Finished runs are kept, so an interrupted sweep resumes where it stopped. With --backend ray each
+    run is a Ray task (on the machines of a cluster with --address; no shared filesystem needed).
 
     Example: multipolar sweep --instances zoo/instances/cartpole.json --targets 8-15 \\
     --methods mlp,rpl,a2t,multipolar --k 4 --source-sets 3 --seeds 1,2,3 --timesteps 100000 -j 2
@@ -233,9 +281,9 @@ def sweep(
     from multipolar_cli.errors import UserError
     from multipolar_cli.fileio import check_output_dir
     from multipolar_cli.training import sweep as sweep_lib
-    from multipolar_cli.training.runner import run_jobs
     from multipolar_cli.zoo.refs import resolve_all, zoo_sources
 
+    _check_backend(backend, address, cpus_per_run)
     if k < 1 or source_sets < 1:
         raise UserError("--k and --source-sets must be at least 1")
     method_list, inst_set, family, cfg, zoo_obj = _targets_setup(methods, "--methods", instances_file, config, sets,
@@ -256,7 +304,7 @@ def sweep(
         return
     check_output_dir(runs, "--runs")
     _clean_debris(runs)
-    outcomes = run_jobs(plan, workers=jobs, threads=threads, console=err)
+    outcomes = _run_targets(plan, backend, address, cpus_per_run, jobs, threads)
     _print_runs(outcomes, cfg.timesteps)
     _finish(outcomes)
 
