@@ -341,9 +341,9 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
         report(done.get("timesteps", 0), done.get("final_return"))
         return {"name": job.name, "path": str(final_dir), "final_return": done.get("final_return"), "skipped": True}
     # a folder of its own: two processes given the same run never write into each other's files
-    work = Path(job.runs) / f"{job.name}.partial-{uuid.uuid4().hex[:8]}"
+    work = partial_path(Path(job.runs), job.name)
     try:
-        new_partial(work)
+        _make_partial(work)
         status = train_into(job, work, report)
     except KeyboardInterrupt:  # the user stopped it: nothing to inspect, nothing left behind
         shutil.rmtree(work, ignore_errors=True)
@@ -352,9 +352,17 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
     return {"name": job.name, "path": str(final_dir), "final_return": status["final_return"], "skipped": kept}
 
 
-def new_partial(work: Path) -> Path:
-    """Make `work` (`<runs>/<name>.partial-<random>`) with the owning process recorded, so that one left
-    behind by a killed process can be told from one still being written (`fileio.leftovers`)."""
+def partial_path(runs: Path, name: str) -> Path:
+    return runs / f"{name}.partial-{uuid.uuid4().hex[:8]}"
+
+
+def new_partial(runs: Path, name: str) -> Path:
+    """A new `<runs>/<name>.partial-<random>` with the owning process recorded, so that one left behind
+    by a killed process can be told from one still being written (`fileio.leftovers`)."""
+    return _make_partial(partial_path(runs, name))
+
+
+def _make_partial(work: Path) -> Path:
     work.mkdir(parents=True)
     atomic_write_json(work / OWNER_FILE, owner_record())
     return work
@@ -363,10 +371,14 @@ def new_partial(work: Path) -> Path:
 def train_into(job: TransferJob, work: Path, report: ProgressFn) -> dict[str, Any]:
     """Train the job's target with `work` as its run folder: config.json, episodes, theta_agg.json,
     policy.safetensors, and status.json last ("done"; "failed" with the reason if anything raises)."""
-    family = get_family(job.family)
-    inst = Instance.model_validate(job.instance)
-    cfg = resolve(family, job.config)
     started = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    try:  # a job built by hand (library use, another machine's version) is checked here too
+        family = get_family(job.family)
+        inst = Instance.model_validate(job.instance)
+        cfg = resolve(family, job.config)
+    except (UserError, ValueError) as e:
+        atomic_write_json(work / "status.json", {"status": "failed", "started": started, "error": str(e)})
+        raise
     config = {
         "name": job.name, "env": family.name, "env_id": family.env_id, "method": job.method,
         "k": len(job.sources), "seed": job.seed, "timesteps": cfg.timesteps,
