@@ -58,7 +58,7 @@ def test_builtin_entry_points_are_the_builtin_table():
     except PackageNotFoundError:
         installed = []
     if installed:  # pip-installed (CI: -e .): the registry reads these; a stale install shows here
-        assert installed == list(BUILTIN.items())
+        assert sorted(installed) == sorted(BUILTIN.items())  # installers may write them sorted
     builtins = [(r.name, r.ref) for r in discover() if r.builtin]
     assert builtins == list(BUILTIN.items())  # from the entry points, or the table where they are absent
 

@@ -95,7 +95,10 @@ def discover() -> list[Registration]:
         else:
             where = f"{dist.name} {dist.version}" if dist is not None else "an entry point"
             others.append(Registration(ep.value, where, ep.name))
-    builtin = own or [Registration(ref, "built-in", name) for name, ref in BUILTIN.items()]
+    # in the table's order (the paper's), not the metadata's (installers may write entry points sorted)
+    order = {name: i for i, name in enumerate(BUILTIN)}
+    builtin = sorted(own, key=lambda r: (order.get(r.name, len(order)), r.name)) or [
+        Registration(ref, "built-in", name) for name, ref in BUILTIN.items()]
     from_env = [Registration(ref.strip(), PLUGINS_VAR) for ref in os.environ.get(PLUGINS_VAR, "").split(",")
                 if ref.strip()]
     return builtin + sorted(others, key=lambda r: (r.name, r.origin)) + from_env

@@ -457,6 +457,8 @@ def install_run(work: Path, final_dir: Path, overwrite: bool = False) -> bool:
     finally:
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
+    # the marker of an unfinished folder; left behind by a kill just here it is harmless
+    (final_dir / OWNER_FILE).unlink(missing_ok=True)
     return True
 
 
