@@ -109,6 +109,8 @@ def _worker_run(index: int, job: Any) -> dict[str, Any]:
     _RUNNING = True
     try:
         return execute(job, report)
+    except KeyboardInterrupt:  # its run folder is removed; exit rather than take the pool's next job
+        os._exit(130)
     finally:
         _RUNNING = False
 
@@ -139,6 +141,7 @@ def _interrupt(pool: ProcessPoolExecutor, grace: float = 30.0) -> None:
         p.join(max(0.0, deadline - time.monotonic()))
         if p.is_alive():
             p.kill()
+            p.join(5.0)  # reaped, so that its unfinished folder is seen as an ended process's
     pool.shutdown(wait=False, cancel_futures=True)
 
 
