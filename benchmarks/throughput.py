@@ -1,39 +1,60 @@
-"""Throughput of MULTIPOLAR against plain SB3 PPO, measured side by side in one run.
+"""Throughput of MULTIPOLAR against plain SB3 PPO/SAC: CPU time, interleaved pairs, a CI on the ratio.
 
-    .venv/bin/python benchmarks/throughput.py                 # CartPole and Hopper, K = 1, 4, 16, 64
-    .venv/bin/python benchmarks/throughput.py --envs cartpole --reps 3 --json out.json
+    .venv/bin/python benchmarks/throughput.py --quick             # a first look (~10 min)
+    .venv/bin/python benchmarks/throughput.py                     # CartPole, Acrobot, Hopper, LunarLander
+    .venv/bin/python benchmarks/throughput.py --envs cartpole --k 4,16 --pairs 20 --json out.json
 
-Runs alternate (plain, K=1, K=4, ..., the order rotating every repetition) so that machine drift
-hits all of them alike; each ratio is taken within a repetition, then the median over repetitions.
-Every run uses the env's paper preset, identical for plain PPO (`MlpPolicy`) and MULTIPOLAR
-(`multipolar transfer`'s own code path), one torch thread. Both use the optimizer setting every
-`multipolar` run uses (Adam's multi-tensor update, bitwise the same as SB3's default); one more row,
-"sb3-default", is plain PPO with SB3's own default optimizer, to show what that setting buys.
-Source policies are random MLPs of the zoo's architecture, with observation statistics where the
-env's preset normalises (as the zoo's): speed does not depend on their skill.
-Also measured: inference of a trained target alone (sources + policy, deterministic action from a
-raw observation) against one MLP of the same size, for a batch of 1 and of 1024.
+Measurement. For each env and K, a plain model and a MULTIPOLAR model are built in this process
+and both warmed up; then they train in alternating chunks (A B B A A B ...: each pair's order
+flips, so drift within a pair cancels), each chunk a whole number of rollouts + updates (PPO) or
+of env steps with their gradient steps (SAC), continuing the same run (`learn(...,
+reset_num_timesteps=False)`), so both stay at the same point of training. A chunk's cost is the
+CPU time of this process (`time.process_time`, one torch and BLAS thread): time spent waiting for
+a CPU on a loaded host is not counted, which wall time would. The ratio of a pair is
+plain CPU time / MULTIPOLAR CPU time for the same env steps (a throughput ratio); the table gives
+the median over pairs with a 95 % bootstrap CI (scipy, percentile, pairs resampled).
+
+The reference is plain SB3 PPO/SAC with SB3's own `MlpPolicy`, the env's preset hyperparameters
+and the optimizer setting every `multipolar` run uses (`training.jobs.build_model(method="mlp")`);
+MULTIPOLAR is `build_model(method="multipolar")` over a `SourceActions` env, as `multipolar
+transfer` builds it. Source policies are random MLPs of the zoo's architecture, with observation
+statistics where the env's preset normalises (as the zoo's): speed does not depend on their skill.
+`--sb3-default` adds plain PPO/SAC with SB3's own default optimizer settings against the reference.
+
+Acting: deterministic actions of a target (`Target.act`: its normalisation, the K sources, the
+policy) against a plain MLP target of the same size through the same `Target.act`, for a batch of
+1 and of 1,024 raw observations; also interleaved pairs of CPU-timed blocks, median ratio and CI.
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import json
-import statistics
+import math
+import os
 import sys
 import time
 
 import numpy as np
 
-from multipolar_cli.training.config import resolve
+from multipolar_cli.deploy.target import Target
 from multipolar_cli.envs import get_family
+from multipolar_cli.training.config import resolve
+from multipolar_cli.training.jobs import build_model, make_venv
 from multipolar_cli.training.runner import set_threads
 from multipolar_cli.zoo.sources import SourceActor, SourceBank
-from multipolar_cli.deploy.target import Target
-from multipolar_cli.training.jobs import build_model, make_venv
 
-STEPS = {"cartpole": 20_480, "acrobot": 16_384, "hopper": 16_384, "ant": 16_384, "pendulum-swingup": 32_768,
-         "lunarlander": 2_000}
+ENVS = ("cartpole", "acrobot", "hopper", "lunarlander")
+# env steps per timed chunk: a whole number of rollouts (PPO), ~1-2 s of CPU for plain on this host
+CHUNK = {"cartpole": 2048, "acrobot": 4096, "hopper": 16384, "ant": 2048, "pendulum-swingup": 16384,
+         "lunarlander": 500}
+QUICK_CHUNK = {"cartpole": 1024, "acrobot": 4096, "hopper": 16384, "ant": 2048, "pendulum-swingup": 16384,
+               "lunarlander": 250}
+# throughput ratio lines (issue 15); K = 1 has none of its own
+GOALS = {4: 0.95, 16: 0.93, 64: 0.9}
+ACT_GOAL = 0.8  # batch-1 acting for K <= 16
+SB3_DEFAULT = -1  # plain PPO/SAC exactly as SB3 ships it (its default optimizer settings)
 
 
 def random_sources(k: int, obs_dim: int, d: int, hidden: list[int], activation: str, output: str,
@@ -53,7 +74,7 @@ def random_sources(k: int, obs_dim: int, d: int, hidden: list[int], activation: 
 def sources_for(family_name: str, k: int) -> SourceBank:
     family = get_family(family_name)
     cfg = resolve(family)
-    env = family.make({p.name: (p.low + p.high) / 2 for p in family.params})
+    env = family.make(mid_params(family))
     obs_dim = env.observation_space.shape[0]
     stats = cfg.normalize_obs  # like the zoo's sources: observation statistics only where the preset normalises
     if hasattr(env.action_space, "n"):
@@ -65,110 +86,189 @@ def sources_for(family_name: str, k: int) -> SourceBank:
                                      obs_stats=stats))
 
 
-SB3_DEFAULT = -1  # plain PPO exactly as SB3 ships it (its default optimizer settings)
-
-
-def train_speed(family_name: str, k: int, steps: int) -> float:
-    """Env steps per second of one training run (model built outside the timed part)."""
-    family = get_family(family_name)
-    cfg = resolve(family, timesteps=steps)
-    params = {p.name: (p.low + p.high) / 2 for p in family.params}
-    bank = sources_for(family_name, k) if k > 0 else None
-    venv = make_venv(family, params, cfg, seed=0, bank=bank)
-    if k == SB3_DEFAULT:
-        model = sb3_as_shipped(cfg, venv)
-    else:
-        model = build_model(cfg, venv, seed=0, method="multipolar" if k else "mlp")
-    t0 = time.perf_counter()
-    model.learn(steps)
-    elapsed = time.perf_counter() - t0
-    venv.close()
-    return model.num_timesteps / elapsed
+def mid_params(family) -> dict[str, float]:
+    return {p.name: (p.low + p.high) / 2 for p in family.params}
 
 
 def sb3_as_shipped(cfg, venv):
     """SB3's PPO/SAC with MlpPolicy and nothing of ours: the preset's hyperparameters, SB3's defaults."""
-    from stable_baselines3 import PPO, SAC
+    from stable_baselines3.common.logger import Logger
 
     from multipolar_cli.training.config import ACTIVATIONS
+    from multipolar_cli.training.ppo import PPO  # the preset's value loss needs it; SB3's train() otherwise
+    from stable_baselines3 import SAC
 
     algo = PPO if cfg.algorithm == "ppo" else SAC
-    return algo("MlpPolicy", venv, seed=0, device="cpu", verbose=0, **cfg.sb3_kwargs(),
-                policy_kwargs={"net_arch": list(cfg.net_arch), "activation_fn": ACTIVATIONS[cfg.activation]})
+    model = algo("MlpPolicy", venv, seed=0, device="cpu", verbose=0, **cfg.sb3_kwargs(),
+                 policy_kwargs={"net_arch": list(cfg.net_arch), "activation_fn": ACTIVATIONS[cfg.activation]})
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    return model
 
 
-def inference_speed(family_name: str, k: int, batch: int, seconds: float = 1.0) -> float:
-    """Deterministic actions per second from raw observations, as a loaded target gives them
-    (`Target.act`: its normalisation, the sources (k > 0), the policy), or one MLP (k = 0)."""
+def make_model(family_name: str, k: int, chunk: int | None = None):
+    """(model, chunk, warm-up steps): plain (k = 0), MULTIPOLAR over k random sources, or SB3 as shipped."""
     family = get_family(family_name)
-    cfg = resolve(family, timesteps=1000).model_copy(update={"n_envs": 1})
-    params = {p.name: (p.low + p.high) / 2 for p in family.params}
-    bank = sources_for(family_name, k) if k else None
-    venv = make_venv(family, params, cfg, seed=0, bank=bank)
+    cfg = resolve(family)
+    bank = sources_for(family_name, k) if k > 0 else None
+    venv = make_venv(family, mid_params(family), cfg, seed=0, bank=bank)
+    model = sb3_as_shipped(cfg, venv) if k == SB3_DEFAULT else \
+        build_model(cfg, venv, seed=0, method="multipolar" if k > 0 else "mlp")
+    chunk = chunk or CHUNK[family_name]
+    if cfg.algorithm == "ppo":
+        rollout = cfg.n_steps * cfg.n_envs
+        chunk = rollout * max(1, math.ceil(chunk / rollout))
+        warm = rollout
+    else:  # past learning_starts, so that every timed step also takes its gradient step
+        warm = cfg.learning_starts + cfg.batch_size
+    return model, chunk, warm
+
+
+def bootstrap_median(ratios: list[float], seed: int = 0) -> tuple[float, float, float]:
+    """Median of the pair ratios with its 95 % bootstrap CI (percentile; pairs resampled)."""
+    from scipy import stats
+
+    x = np.asarray(ratios, dtype=np.float64)
+    if len(x) < 3:
+        return float(np.median(x)), float("nan"), float("nan")
+    res = stats.bootstrap((x,), np.median, n_resamples=10_000, confidence_level=0.95, method="percentile",
+                          random_state=np.random.default_rng(seed))
+    return float(np.median(x)), float(res.confidence_interval.low), float(res.confidence_interval.high)
+
+
+def cpu_seconds(fn) -> float:
+    gc.collect()
+    t0 = time.process_time()
+    fn()
+    return time.process_time() - t0
+
+
+def training_pairs(env: str, k: int, pairs: int, chunk: int | None, log) -> dict:
+    """Interleaved CPU-timed chunks of a plain model and a MULTIPOLAR (or SB3-default) one."""
+    (ref, chunk, warm), (other, _, _) = make_model(env, 0, chunk), make_model(env, k, chunk)
+    for m in (ref, other):
+        m.learn(warm, reset_num_timesteps=False)
+    t_ref, t_other = [], []
+    for i in range(pairs):
+        order = [(ref, t_ref), (other, t_other)]
+        for model, times in (order if i % 2 == 0 else order[::-1]):
+            times.append(cpu_seconds(lambda: model.learn(chunk, reset_num_timesteps=False)))
+        log(f"{env} K={k} pair {i}: plain {chunk / t_ref[-1]:,.0f}, other {chunk / t_other[-1]:,.0f} steps/s (CPU), "
+            f"ratio {t_ref[-1] / t_other[-1]:.3f}")
+    for m in (ref, other):
+        m.env.close()
+    ratios = [a / b for a, b in zip(t_ref, t_other)]
+    med, lo, hi = bootstrap_median(ratios)
+    return {"env": env, "algorithm": resolve(get_family(env)).algorithm,
+            "method": "sb3-default" if k == SB3_DEFAULT else "multipolar", "K": max(k, 0), "chunk": chunk,
+            "plain_steps_per_cpu_s": chunk / float(np.median(t_ref)),
+            "steps_per_cpu_s": chunk / float(np.median(t_other)),
+            "ratio": med, "ci_low": lo, "ci_high": hi, "goal": GOALS.get(k) if k > 0 else None,
+            "ratios": [round(r, 4) for r in ratios]}
+
+
+def make_target(env: str, k: int) -> tuple[Target, int]:
+    """An untrained target (sources + policy, or one MLP for k = 0) as `load_target` builds it."""
+    family = get_family(env)
+    cfg = resolve(family).model_copy(update={"n_envs": 1})
+    bank = sources_for(env, k) if k else None
+    venv = make_venv(family, mid_params(family), cfg, seed=0, bank=bank)
     model = build_model(cfg, venv, seed=0, method="multipolar" if k else "mlp")
-    obs_dim = venv.observation_space["obs"].shape[0] if k else venv.observation_space.shape[0]
-    stats = (np.zeros(obs_dim), np.ones(obs_dim)) if cfg.normalize_obs else (None, None)
-    target = Target(family, {}, model.policy, bank, *stats)
+    obs_dim = family.make(mid_params(family)).observation_space.shape[0]
+    rng = np.random.default_rng(1)
+    stats = (rng.normal(size=obs_dim), rng.uniform(0.5, 2, size=obs_dim)) if cfg.normalize_obs else (None, None)
+    model.policy.set_training_mode(False)
+    venv.close()
+    return Target(family, {}, model.policy, bank, *stats), obs_dim
+
+
+def acting_pairs(env: str, k: int, batch: int, pairs: int, block_s: float, log) -> dict:
+    """Interleaved CPU-timed blocks of `Target.act` calls: a plain MLP target, then the K-source target."""
+    (mlp, obs_dim), (target, _) = make_target(env, 0), make_target(env, k)
     raw = np.random.default_rng(0).normal(size=(batch, obs_dim)).astype(np.float32)
-    target.act(raw)
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        target.act(raw)
+    obs = raw[0] if batch == 1 else raw  # batch 1: one observation, as an agent acting in an env passes it
+    target.act(obs), mlp.act(obs)
+    n, t0 = 0, time.process_time()
+    while time.process_time() - t0 < block_s / 4:  # calls per block: ~block_s of CPU for the target
+        target.act(obs)
         n += 1
-    return n * batch / (time.perf_counter() - t0)
+    n *= 4
+
+    def block(t):
+        for _ in range(n):
+            t.act(obs)
+
+    t_mlp, t_target = [], []
+    for i in range(pairs):
+        order = [(mlp, t_mlp), (target, t_target)]
+        for t, times in (order if i % 2 == 0 else order[::-1]):
+            times.append(cpu_seconds(lambda: block(t)))
+    ratios = [a / b for a, b in zip(t_mlp, t_target)]
+    med, lo, hi = bootstrap_median(ratios)
+    log(f"{env} acting K={k} batch {batch}: ratio {med:.3f} ({lo:.3f}-{hi:.3f})")
+    return {"env": env, "K": k, "batch": batch, "mlp_actions_per_cpu_s": n * batch / float(np.median(t_mlp)),
+            "actions_per_cpu_s": n * batch / float(np.median(t_target)), "ratio": med, "ci_low": lo, "ci_high": hi,
+            "goal": ACT_GOAL if batch == 1 and k <= 16 else None, "ratios": [round(r, 4) for r in ratios]}
 
 
-def name(k: int) -> str:
-    return "sb3-default" if k == SB3_DEFAULT else "mlp" if k == 0 else "multipolar"
+def verdict(r: dict) -> str:
+    if r["goal"] is None:
+        return ""
+    if r["ci_low"] >= r["goal"]:
+        return "met"
+    return "missed" if r["ci_high"] < r["goal"] else "unclear"
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--envs", default="cartpole,hopper")
+    ap.add_argument("--envs", default=",".join(ENVS))
     ap.add_argument("--k", default="1,4,16,64")
-    ap.add_argument("--reps", type=int, default=5)
-    ap.add_argument("--steps", type=int, default=None, help="env steps per run (default per env)")
+    ap.add_argument("--pairs", type=int, default=None, help="interleaved pairs per row (default 12, quick 5)")
+    ap.add_argument("--chunk", type=int, default=None, help="env steps per timed chunk (default per env)")
+    ap.add_argument("--quick", action="store_true", help="a first look: K = 4, fewer and shorter chunks")
+    ap.add_argument("--sb3-default", action="store_true", help="also SB3 as shipped against the reference")
+    ap.add_argument("--no-training", action="store_true")
+    ap.add_argument("--no-acting", action="store_true")
     ap.add_argument("--json", default=None, help="also write the results to this file")
     args = ap.parse_args(argv)
     set_threads(1)  # torch and BLAS, as every `multipolar` run
-    ks = [int(x) for x in args.k.split(",")]
-    results = {"training": [], "inference": []}
-    for env in args.envs.split(","):
-        steps = args.steps or STEPS[env]
-        configs = [SB3_DEFAULT, 0, *ks]
-        speeds: dict[int, list[float]] = {k: [] for k in configs}
-        for rep in range(args.reps):
-            # the order rotates every repetition, so no configuration always runs first or last
-            for k in configs[rep % len(configs):] + configs[:rep % len(configs)]:
-                speeds[k].append(train_speed(env, k, steps))
-                print(f"{env} rep {rep} {name(k)}: {speeds[k][-1]:,.0f} steps/s", file=sys.stderr)
-        for k, v in speeds.items():
-            # ratio per repetition (runs minutes apart, not a whole benchmark apart), then the median
-            ratios = [x / b for x, b in zip(v, speeds[0])]
-            results["training"].append({"env": env, "K": max(k, 0), "method": name(k),
-                                        "steps_per_s": statistics.median(v), "ratio": statistics.median(ratios),
-                                        "ratio_min": min(ratios), "ratio_max": max(ratios),
-                                        "runs": [round(x, 1) for x in v]})
+    envs = args.envs.split(",")
+    ks = [4] if args.quick and args.k == "1,4,16,64" else [int(x) for x in args.k.split(",")]
+    pairs = args.pairs or (5 if args.quick else 12)
+    log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
+    load = lambda: float(open("/proc/loadavg").read().split()[0])  # noqa: E731
+    results = {"host": {"cpus": os.cpu_count(), "started": time.strftime("%Y-%m-%d %H:%M"),
+                        "load_start": load()}, "training": [], "acting": []}
+    for env in [] if args.no_training else envs:
+        chunk = args.chunk or (QUICK_CHUNK[env] if args.quick else None)
+        for k in ([SB3_DEFAULT] if args.sb3_default else []) + ks:
+            results["training"].append(training_pairs(env, k, pairs, chunk, log))
+    for env in [] if args.no_acting else [e for e in envs if e in ("cartpole", "hopper", "lunarlander")]:
         for batch in (1, 1024):
-            mlp = inference_speed(env, 0, batch)
             for k in ks:
-                v = inference_speed(env, k, batch)
-                results["inference"].append({"env": env, "K": k, "batch": batch, "actions_per_s": v,
-                                             "mlp_actions_per_s": mlp, "ratio": v / mlp})
+                results["acting"].append(acting_pairs(env, k, batch, max(pairs, 8), 0.05 if args.quick else 0.2,
+                                                      log))
+    results["host"]["load_end"] = load()
 
-    print("\ntraining throughput (env steps/s, median of runs; ratio = this / plain PPO in the same")
-    print("repetition, median and range over repetitions). mlp = plain SB3 PPO MlpPolicy with the optimizer")
-    print("setting of every multipolar run, the reference; sb3-default = the same with SB3's default optimizer")
-    print(f"{'env':<18}{'method':<14}{'K':>4}{'steps/s':>12}{'ratio':>8}{'range':>16}")
+    print(f"\ntraining throughput: env steps per CPU second; ratio = plain CPU time / MULTIPOLAR CPU time for the "
+          f"same steps,\nmedian over {pairs} interleaved pairs with its 95 % bootstrap CI "
+          f"(load average {results['host']['load_start']:.1f} -> {results['host']['load_end']:.1f}, "
+          f"{os.cpu_count()} CPUs)")
+    print(f"{'env':<13}{'algo':<5}{'method':<12}{'K':>3}{'chunk':>7}{'plain/s':>9}{'this/s':>9}{'ratio':>7}"
+          f"{'95% CI':>15}{'goal':>6}  verdict")
     for r in results["training"]:
-        print(f"{r['env']:<18}{r['method']:<14}{r['K']:>4}{r['steps_per_s']:>12,.0f}{r['ratio']:>8.3f}"
-              f"{r['ratio_min']:>8.3f}-{r['ratio_max']:.3f}")
-    print("\ninference of a trained target (sources + policy) vs one MLP of the same size (actions/s)")
-    print(f"{'env':<18}{'K':>4}{'batch':>7}{'target':>14}{'MLP':>14}{'ratio':>8}")
-    for r in results["inference"]:
-        print(f"{r['env']:<18}{r['K']:>4}{r['batch']:>7}{r['actions_per_s']:>14,.0f}{r['mlp_actions_per_s']:>14,.0f}"
-              f"{r['ratio']:>8.3f}")
-    print("\n" + json.dumps(results))
+        goal = f"{r['goal']:.2f}" if r["goal"] else ""
+        print(f"{r['env']:<13}{r['algorithm']:<5}{r['method']:<12}{r['K']:>3}{r['chunk']:>7}"
+              f"{r['plain_steps_per_cpu_s']:>9,.0f}{r['steps_per_cpu_s']:>9,.0f}{r['ratio']:>7.3f}"
+              f"{r['ci_low']:>8.3f}-{r['ci_high']:.3f}{goal:>6}  {verdict(r)}")
+    if results["acting"]:
+        print("\nacting: Target.act actions per CPU second, K sources + policy vs a plain MLP target of the same size")
+        print(f"{'env':<13}{'K':>3}{'batch':>6}{'MLP/s':>12}{'target/s':>12}{'ratio':>7}{'95% CI':>15}{'goal':>6}"
+              f"  verdict")
+        for r in results["acting"]:
+            goal = f"{r['goal']:.2f}" if r["goal"] else ""
+            print(f"{r['env']:<13}{r['K']:>3}{r['batch']:>6}{r['mlp_actions_per_cpu_s']:>12,.0f}"
+                  f"{r['actions_per_cpu_s']:>12,.0f}{r['ratio']:>7.3f}{r['ci_low']:>8.3f}-{r['ci_high']:.3f}"
+                  f"{goal:>6}  {verdict(r)}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)
