@@ -26,6 +26,7 @@ from stable_baselines3.sac.policies import SACPolicy
 from multipolar_cli.training.config import ACTIVATIONS, resolve
 from multipolar_cli.envs import DEFAULT_PHYSICS, EnvFamily, get_family
 from multipolar_cli.errors import UserError
+from multipolar_cli.training.heads import MultipolarHead
 from multipolar_cli.training.policies import MultipolarPolicy, MultipolarSACPolicy
 from multipolar_cli.zoo.sources import SourceActions, SourceBank, normalize_obs
 from multipolar_cli.zoo.refs import rebuild
@@ -51,6 +52,13 @@ class Target:
     def physics(self) -> str:
         return self.config["target"].get("physics", DEFAULT_PHYSICS)
 
+    def __post_init__(self) -> None:
+        self._head = multipolar_ppo_head(self.policy) if self.bank is not None else None
+        if self._head is not None:
+            # theta_agg as a NumPy view of the parameter (shared memory: it follows the policy's weights)
+            self._theta_agg = self._head.theta_agg.detach().numpy()
+            self._aux_net = self.policy.mlp_extractor.policy_net.nets[0] if self._head.state_aux else None
+
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Deterministic action(s) for raw observation(s) of shape (obs_dim,) or (N, obs_dim)."""
         raw = np.asarray(obs, dtype=np.float32)
@@ -59,9 +67,23 @@ class Target:
         x = raw
         if self.obs_mean is not None:  # the target's own statistics
             x = normalize_obs(raw, self.obs_mean, np.sqrt(self.obs_var + self.obs_epsilon), self.obs_clip)
-        policy_obs = x if self.bank is None else {"obs": x, "sources": self.bank(raw)}
-        action = deterministic_action(self.policy, policy_obs)
+        if self._head is not None:
+            action = self._act_multipolar(x, self.bank(raw))
+        else:
+            policy_obs = x if self.bank is None else {"obs": x, "sources": self.bank(raw)}
+            action = deterministic_action(self.policy, policy_obs)
         return action[0] if single else action
+
+    def _act_multipolar(self, x: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """MULTIPOLAR-PPO's deterministic action, Eq. 2 in NumPy: torch runs only F_aux (one MLP and its
+        last layer, the ops of a plain MLP's actor), because at batch 1 each torch op costs more than
+        all of Eq. 2. Equal to `deterministic_action` up to float32 rounding (the order of the sum)."""
+        f_agg = (self._theta_agg * a).sum(axis=1) / self._head.n_sources  # Eq. 2
+        with th.no_grad():
+            f_aux = self._head.aux(self._aux_net(th.from_numpy(x))) if self._aux_net else self._head.aux_bias
+            f = f_agg + f_aux.numpy()  # Eq. 3
+        space = self.policy.action_space
+        return f.argmax(axis=1) if isinstance(space, spaces.Discrete) else np.clip(f, space.low, space.high)
 
 
 def deterministic_action(policy: BasePolicy, obs: np.ndarray | dict[str, np.ndarray]) -> np.ndarray:
@@ -77,6 +99,14 @@ def deterministic_action(policy: BasePolicy, obs: np.ndarray | dict[str, np.ndar
     if isinstance(space, spaces.Discrete):
         return f.argmax(axis=1)
     return np.clip(f, space.low, space.high)
+
+
+def multipolar_ppo_head(policy: BasePolicy) -> MultipolarHead | None:
+    """The MULTIPOLAR head (Eq. 2-3) of a PPO target policy, or None (A2T, SAC, plain MLP)."""
+    if isinstance(policy, MultipolarPolicy) and type(policy.action_net) is MultipolarHead \
+            and not policy.action_net.pre_tanh:
+        return policy.action_net
+    return None
 
 
 def policy_forward(policy: BasePolicy, obs: th.Tensor | dict[str, th.Tensor]) -> th.Tensor:
