@@ -52,6 +52,12 @@ class ObsOnlyExtractor(BaseFeaturesExtractor):
         return observations["obs"].flatten(1)
 
 
+def preprocess_sources_obs(obs: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
+    """SB3's `preprocess_obs` for {"obs": s_t, "sources": A_t}, both flat float boxes (SourceActions),
+    where it is `.float()` per key: without its per-key dispatch, a share of each forward at batch 8."""
+    return {"obs": obs["obs"].float(), "sources": obs["sources"].float()}
+
+
 def _check_obs_space(observation_space: spaces.Space) -> None:
     if not isinstance(observation_space, spaces.Dict) or set(observation_space.spaces) != {"obs", "sources"}:
         raise ValueError("MULTIPOLAR policies need observations {'obs', 'sources'}: wrap the env in SourceActions")
@@ -136,6 +142,11 @@ class MultipolarPolicy(ActorCriticPolicy):
                                           discrete=isinstance(self.action_space, spaces.Discrete), **self.head_options)
         self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
 
+    def extract_features(self, obs: dict[str, th.Tensor], features_extractor: BaseFeaturesExtractor | None = None):
+        if not self.share_features_extractor:
+            return super().extract_features(obs, features_extractor)
+        return (features_extractor or self.features_extractor)(preprocess_sources_obs(obs))
+
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data["method"] = self.method
@@ -172,7 +183,7 @@ class MultipolarActor(Actor):
         self.register_buffer("action_high", th.as_tensor(action_space.high, dtype=th.float32))
 
     def get_action_dist_params(self, obs):
-        s, a = self.extract_features(obs, self.features_extractor)
+        s, a = self.features_extractor(preprocess_sources_obs(obs))
         a = 2.0 * (a - self.action_low) / (self.action_high - self.action_low) - 1.0  # to SAC's [-1, 1]
         hs = self.latent_pi(s)
         mean = self.mu((hs, a))
