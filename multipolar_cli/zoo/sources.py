@@ -112,6 +112,7 @@ class _StackedMLP:
         self.w1_joint = np.ascontiguousarray(np.concatenate([s.weights[0].T for s in sources], axis=1),
                                              dtype=np.float32)
         self.b1_joint = np.concatenate([s.biases[0] for s in sources]).astype(np.float32)
+        self.hidden_layers = list(zip(self.weights[1:], self.biases[1:]))
         self.relu = s0.activation == "relu"
         self.output = s0.output
         self.action_dim = s0.action_dim
@@ -133,19 +134,22 @@ class _StackedMLP:
             self.high = np.stack([s.action_high for s in sources]).astype(np.float32)[:, None, :]
 
     def _activate(self, h: np.ndarray) -> np.ndarray:
-        return np.maximum(h, 0, out=h) if self.relu else np.tanh(h, out=h)
+        """In place when contiguous; a strided (G, N, H) view is read once into a fresh contiguous
+        array (element-wise, so the same numbers) rather than copied and then activated."""
+        out = h if h.flags.c_contiguous else np.empty(h.shape, np.float32)
+        return np.maximum(h, 0, out=out) if self.relu else np.tanh(h, out=out)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         """(N, obs_dim) raw observations -> (N, G, D) actions."""
         if self.normalized:  # each source sees the observation normalised with its own statistics
             h = np.matmul(normalize_obs(obs[None], self.mean, self.std, self.clip), self.weights[0])
-        else:
-            # (N, G*H) -> (G, N, H); the activation below makes it contiguous
-            h = (obs.astype(np.float32, copy=False) @ self.w1_joint).reshape(len(obs), self.n, self.hidden0)
-            h = h.transpose(1, 0, 2)
-        h += self.biases[0]
-        for w, b in zip(self.weights[1:], self.biases[1:]):
-            h = np.matmul(self._activate(np.ascontiguousarray(h)), w)
+            h += self.biases[0]
+        else:  # one GEMM for all G sources, (N, G*H), its bias added while contiguous, seen as (G, N, H)
+            h = obs.astype(np.float32, copy=False) @ self.w1_joint
+            h += self.b1_joint
+            h = h.reshape(len(obs), self.n, self.hidden0).transpose(1, 0, 2)
+        for w, b in self.hidden_layers:
+            h = np.matmul(self._activate(h), w)
             h += b
         if self.output == "argmax":
             return self.eye[h.argmax(-1).T]  # one-hot, built directly in (N, G, D) order
@@ -181,12 +185,13 @@ class SourceBank:
             else:
                 self._controllers.append((k, s))
         self._groups = [(np.asarray(idx), _StackedMLP([sources[k] for k in idx])) for idx in groups.values()]
+        self._single = self._groups[0][1] if len(self._groups) == 1 and not self._controllers else None
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         if not (isinstance(obs, np.ndarray) and obs.ndim == 2):
             obs = np.asarray(obs).reshape(-1, self.obs_dim)
-        if len(self._groups) == 1 and not self._controllers:
-            return self._groups[0][1](obs)
+        if self._single is not None:
+            return self._single(obs)
         out = np.empty((obs.shape[0], self.n_sources, self.action_dim), dtype=np.float32)
         for idx, mlp in self._groups:
             out[:, idx, :] = mlp(obs)
