@@ -132,3 +132,8 @@ def test_multipolar_acting_path_matches_the_policy_forward(rng, env, method):
         np.testing.assert_array_equal(target.act(raw), expected)
         assert target.act(raw[3]) == expected[3]
     assert len(set(np.asarray(expected).reshape(len(raw), -1)[:, 0].tolist())) > 1  # not a constant policy
+    with th.no_grad():  # weights changed in place after the target was built: it follows them
+        policy.action_net.theta_agg.mul_(-1.0)
+    after = deterministic_action(policy, {"obs": x, "sources": bank(raw)})
+    assert not np.array_equal(after, expected)
+    np.testing.assert_allclose(target.act(raw), after, atol=1e-5)

@@ -55,9 +55,8 @@ class Target:
     def __post_init__(self) -> None:
         self._head = multipolar_ppo_head(self.policy) if self.bank is not None else None
         if self._head is not None:
-            # theta_agg as a NumPy view of the parameter (shared memory: it follows the policy's weights)
-            self._theta_agg = self._head.theta_agg.detach().numpy()
             self._aux_net = self.policy.mlp_extractor.policy_net.nets[0] if self._head.state_aux else None
+            self._agg, self._agg_version = None, None
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Deterministic action(s) for raw observation(s) of shape (obs_dim,) or (N, obs_dim)."""
@@ -78,12 +77,23 @@ class Target:
         """MULTIPOLAR-PPO's deterministic action, Eq. 2 in NumPy: torch runs only F_aux (one MLP and its
         last layer, the ops of a plain MLP's actor), because at batch 1 each torch op costs more than
         all of Eq. 2. Equal to `deterministic_action` up to float32 rounding (the order of the sum)."""
-        f_agg = (self._theta_agg * a).sum(axis=1) / self._head.n_sources  # Eq. 2
+        f_agg = a.reshape(len(a), -1) @ self._agg_matrix()  # Eq. 2
         with th.no_grad():
             f_aux = self._head.aux(self._aux_net(th.from_numpy(x))) if self._aux_net else self._head.aux_bias
             f = f_agg + f_aux.numpy()  # Eq. 3
         space = self.policy.action_space
         return f.argmax(axis=1) if isinstance(space, spaces.Discrete) else np.clip(f, space.low, space.high)
+
+    def _agg_matrix(self) -> np.ndarray:
+        """Eq. 2 as one matmul, F_agg = vec(A_t) @ M with M = [diag(theta_1); ...; diag(theta_K)] / K
+        (K*D, D): one NumPy call instead of three. Rebuilt whenever theta_agg changed in place."""
+        theta = self._head.theta_agg
+        if self._agg_version != theta._version:
+            k, d = theta.shape
+            t = theta.detach().numpy() / k
+            self._agg = np.ascontiguousarray((t[:, :, None] * np.eye(d, dtype=np.float32)).reshape(k * d, d))
+            self._agg_version = theta._version
+        return self._agg
 
 
 def deterministic_action(policy: BasePolicy, obs: np.ndarray | dict[str, np.ndarray]) -> np.ndarray:
