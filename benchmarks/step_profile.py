@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--env", default="cartpole")
     ap.add_argument("--k", type=int, default=4)
-    ap.add_argument("--steps", type=int, default=None, help="env steps per model (default: 8 chunks)")
+    ap.add_argument("--steps", type=int, default=None, help="env steps per model (default: 8 chunks, at least 8,192)")
     args = ap.parse_args(argv)
     set_threads(1)
     # tensor.backward is a class attribute: one wrapper, attributed to the model whose chunk runs
@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
         models[tag], chunk, warm = make_model(args.env, k)
         models[tag].learn(warm, reset_num_timesteps=False)
         instrument(models[tag])
-    steps = args.steps or 8 * chunk
+    steps = args.steps or max(8 * chunk, 8192)
     n_chunks = max(1, steps // chunk)
     for i in range(n_chunks):
         for tag in (list(models) if i % 2 == 0 else list(models)[::-1]):

@@ -1,16 +1,19 @@
 """Throughput of MULTIPOLAR against plain SB3 PPO/SAC: CPU time, interleaved pairs, a CI on the ratio.
 
-    .venv/bin/python benchmarks/throughput.py --quick             # a first look (~10 min)
-    .venv/bin/python benchmarks/throughput.py                     # CartPole, Acrobot, Hopper, LunarLander
-    .venv/bin/python benchmarks/throughput.py --envs cartpole --k 4,16 --pairs 20 --json out.json
+    .venv/bin/python benchmarks/throughput.py --quick --envs cartpole   # a first look (~1 min)
+    .venv/bin/python benchmarks/throughput.py --quick                   # all four envs, K = 4 (~15 min)
+    .venv/bin/python benchmarks/throughput.py                           # K = 1, 4, 16, 64, 60 pairs each
+    .venv/bin/python benchmarks/throughput.py --envs cartpole --k 4,16,64 --json out.json
 
 Measurement. For each env and K, a plain model and a MULTIPOLAR model are built in this process
 and both warmed up; then they train in alternating chunks (A B B A A B ...: each pair's order
 flips, so drift within a pair cancels), each chunk a whole number of rollouts + updates (PPO) or
 of env steps with their gradient steps (SAC), continuing the same run (`learn(...,
 reset_num_timesteps=False)`), so both stay at the same point of training. A chunk's cost is the
-CPU time of this process (`time.process_time`, one torch and BLAS thread): time spent waiting for
-a CPU on a loaded host is not counted, which wall time would. The ratio of a pair is
+CPU time of this process (`time.process_time`, one torch and BLAS thread) inside the training loop
+(`collect_rollouts` + `train`): time spent waiting for a CPU on a loaded host is not counted, which
+wall time would. Chunks are short (CartPole: one 256-step rollout and its update) and pairs many (60):
+a loaded host's noise is then paired out and averaged down rather than resolved by long chunks. The ratio of a pair is
 plain CPU time / MULTIPOLAR CPU time for the same env steps (a throughput ratio); the table gives
 the median over pairs with a 95 % bootstrap CI (scipy, percentile, pairs resampled).
 
@@ -46,11 +49,11 @@ from multipolar_cli.training.runner import set_threads
 from multipolar_cli.zoo.sources import SourceActor, SourceBank
 
 ENVS = ("cartpole", "acrobot", "hopper", "lunarlander")
-# env steps per timed chunk: a whole number of rollouts (PPO), ~1-2 s of CPU for plain on this host
-CHUNK = {"cartpole": 2048, "acrobot": 4096, "hopper": 16384, "ant": 2048, "pendulum-swingup": 16384,
-         "lunarlander": 500}
-QUICK_CHUNK = {"cartpole": 1024, "acrobot": 4096, "hopper": 16384, "ant": 2048, "pendulum-swingup": 16384,
-               "lunarlander": 250}
+# env steps per timed chunk: one rollout + update (PPO; rounded up to whole rollouts), or a few hundred SAC
+# steps. Short chunks, many pairs: each pair's two chunks run close in time, so the pair ratio sees the same
+# host load and the CI on the median narrows with the number of pairs (CartPole: 60 pairs, +-0.8 %).
+CHUNK = {"cartpole": 256, "acrobot": 4096, "hopper": 16384, "ant": 2048, "pendulum-swingup": 16384,
+         "lunarlander": 250}
 # throughput ratio lines (issue 15); K = 1 has none of its own
 GOALS = {4: 0.95, 16: 0.93, 64: 0.9}
 ACT_GOAL = 0.8  # batch-1 acting for K <= 16
@@ -142,16 +145,43 @@ def cpu_seconds(fn) -> float:
     return time.process_time() - t0
 
 
+class LoopClock:
+    """CPU time of a model's training loop only: its `collect_rollouts` and `train` calls (PPO and SAC
+    alike), not `learn`'s per-call setup, which a short chunk would otherwise count in both models."""
+
+    def __init__(self, model):
+        self.seconds = 0.0
+        for name in ("collect_rollouts", "train"):
+            setattr(model, name, self._timed(getattr(model, name)))
+
+    def _timed(self, fn):
+        def wrapper(*args, **kwargs):
+            t0 = time.process_time()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.seconds += time.process_time() - t0
+
+        return wrapper
+
+    def run(self, fn) -> float:
+        gc.collect()
+        before = self.seconds
+        fn()
+        return self.seconds - before
+
+
 def training_pairs(env: str, k: int, pairs: int, chunk: int | None, log) -> dict:
     """Interleaved CPU-timed chunks of a plain model and a MULTIPOLAR (or SB3-default) one."""
     (ref, chunk, warm), (other, _, _) = make_model(env, 0, chunk), make_model(env, k, chunk)
     for m in (ref, other):
         m.learn(warm, reset_num_timesteps=False)
+    clocks = {id(m): LoopClock(m) for m in (ref, other)}
     t_ref, t_other = [], []
     for i in range(pairs):
         order = [(ref, t_ref), (other, t_other)]
         for model, times in (order if i % 2 == 0 else order[::-1]):
-            times.append(cpu_seconds(lambda: model.learn(chunk, reset_num_timesteps=False)))
+            times.append(clocks[id(model)].run(lambda: model.learn(chunk, reset_num_timesteps=False)))
         log(f"{env} K={k} pair {i}: plain {chunk / t_ref[-1]:,.0f}, other {chunk / t_other[-1]:,.0f} steps/s (CPU), "
             f"ratio {t_ref[-1] / t_other[-1]:.3f}")
     for m in (ref, other):
@@ -222,9 +252,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--envs", default=",".join(ENVS))
     ap.add_argument("--k", default="1,4,16,64")
-    ap.add_argument("--pairs", type=int, default=None, help="interleaved pairs per row (default 12, quick 5)")
+    ap.add_argument("--pairs", type=int, default=None, help="interleaved pairs per row (default 60, quick 20)")
     ap.add_argument("--chunk", type=int, default=None, help="env steps per timed chunk (default per env)")
-    ap.add_argument("--quick", action="store_true", help="a first look: K = 4, fewer and shorter chunks")
+    ap.add_argument("--quick", action="store_true", help="a first look: K = 4 (unless --k), 20 pairs")
     ap.add_argument("--sb3-default", action="store_true", help="also SB3 as shipped against the reference")
     ap.add_argument("--no-training", action="store_true")
     ap.add_argument("--no-acting", action="store_true")
@@ -233,20 +263,19 @@ def main(argv: list[str] | None = None) -> int:
     set_threads(1)  # torch and BLAS, as every `multipolar` run
     envs = args.envs.split(",")
     ks = [4] if args.quick and args.k == "1,4,16,64" else [int(x) for x in args.k.split(",")]
-    pairs = args.pairs or (5 if args.quick else 12)
+    pairs = args.pairs or (20 if args.quick else 60)
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
     load = lambda: float(open("/proc/loadavg").read().split()[0])  # noqa: E731
     results = {"host": {"cpus": os.cpu_count(), "started": time.strftime("%Y-%m-%d %H:%M"),
                         "load_start": load()}, "training": [], "acting": []}
     for env in [] if args.no_training else envs:
-        chunk = args.chunk or (QUICK_CHUNK[env] if args.quick else None)
+        chunk = args.chunk
         for k in ([SB3_DEFAULT] if args.sb3_default else []) + ks:
             results["training"].append(training_pairs(env, k, pairs, chunk, log))
     for env in [] if args.no_acting else [e for e in envs if e in ("cartpole", "hopper", "lunarlander")]:
         for batch in (1, 1024):
             for k in ks:
-                results["acting"].append(acting_pairs(env, k, batch, max(pairs, 8), 0.05 if args.quick else 0.2,
-                                                      log))
+                results["acting"].append(acting_pairs(env, k, batch, pairs, 0.05, log))
     results["host"]["load_end"] = load()
 
     print(f"\ntraining throughput: env steps per CPU second; ratio = plain CPU time / MULTIPOLAR CPU time for the "
