@@ -125,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
             order.append(n)
             if n == "policy.forward":
                 order += [m for m in names if m.startswith("  ")]
-    print(f"{args.env}: us per vectorised step ({n_envs} envs; {vec_steps:,.0f} steps per model), "
+    print(f"{args.env}: us per vectorised step ({n_envs} envs; {vec_steps:,.0f} vectorised steps per model), "
           f"{time.strftime('%Y-%m-%d %H:%M')}, load average {open('/proc/loadavg').read().split()[0]}")
     print(f"{'component':<28}" + "".join(f"{t:>12}{'calls/step':>11}" for t in tags) + f"{'extra':>10}")
     for n in order:
