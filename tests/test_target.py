@@ -98,30 +98,33 @@ def test_changed_source_is_refused(tmp_path, rng):
 
 @pytest.mark.parametrize("env,method", [("cartpole", "multipolar"), ("cartpole", "multipolar-fixed-agg"),
                                         ("cartpole", "multipolar-no-aux-state"), ("cartpole", "rpl"),
-                                        ("pendulum-swingup", "multipolar")])
+                                        ("pendulum-swingup", "multipolar"), ("lunarlander", "multipolar"),
+                                        ("lunarlander", "multipolar-no-aux-state")])
 def test_multipolar_acting_path_matches_the_policy_forward(rng, env, method):
-    """Target.act computes Eq. 2 in NumPy for MULTIPOLAR-PPO heads: the same actions as the torch forward."""
+    """Target.act computes Eq. 2 in NumPy for MULTIPOLAR heads (PPO and SAC): the torch forward's actions."""
     family = get_family(env)
     params = {p.name: p.low + 0.3 * (p.high - p.low) for p in family.params}
-    cfg = resolve(family, {"n_envs": 1, "n_steps": 32, "batch_size": 32})
+    cfg = resolve(family, {"n_envs": 1, "n_steps": 32, "batch_size": 32} if family.algorithm == "ppo" else {})
     probe = family.make(params)
     obs_dim = probe.observation_space.shape[0]
     box = hasattr(probe.action_space, "low")
     d = probe.action_space.shape[0] if box else probe.action_space.n
-    bank = SourceBank([random_actor(rng, obs_dim=obs_dim, d=d, output="clip" if box else "argmax")
+    output = ("tanh" if family.algorithm == "sac" else "clip") if box else "argmax"
+    bank = SourceBank([random_actor(rng, obs_dim=obs_dim, d=d, output=output)
                        for _ in range(1 if method == "rpl" else 5)])
     venv = training.make_venv(family, params, cfg, seed=0, bank=bank)
     policy = training.build_model(cfg, venv, seed=0, method=method).policy
     venv.close()
+    head = policy.actor.mu if family.algorithm == "sac" else policy.action_net
     with th.no_grad():  # weights away from their init, so that theta_agg and F_aux both matter
         for p in policy.parameters():
             p.add_(th.from_numpy(rng.normal(scale=0.5, size=tuple(p.shape)).astype(np.float32)))
         if method == "multipolar-fixed-agg":
-            policy.action_net.theta_agg.mul_(2.0)  # a buffer: the NumPy view must follow it too
+            head.theta_agg.mul_(2.0)  # a buffer: the NumPy view must follow it too
     policy.set_training_mode(False)
     mean, var = rng.normal(size=obs_dim), rng.uniform(0.5, 2, size=obs_dim)
     target = Target(family, {}, policy, bank, mean, var)
-    assert target._head is policy.action_net  # the NumPy path is the one under test
+    assert target._head is head  # the NumPy path is the one under test
     raw = (rng.normal(size=(256, obs_dim)) * 2).astype(np.float32)
     x = normalize_obs(raw, mean, np.sqrt(var + 1e-8), 10.0)
     expected = deterministic_action(policy, {"obs": x, "sources": bank(raw)})
@@ -133,7 +136,7 @@ def test_multipolar_acting_path_matches_the_policy_forward(rng, env, method):
         assert target.act(raw[3]) == expected[3]
     assert len(set(np.asarray(expected).reshape(len(raw), -1)[:, 0].tolist())) > 1  # not a constant policy
     with th.no_grad():  # weights changed in place after the target was built: it follows them
-        policy.action_net.theta_agg.mul_(-1.0)
+        head.theta_agg.mul_(-1.0)
     after = deterministic_action(policy, {"obs": x, "sources": bank(raw)})
     assert not np.array_equal(after, expected)
     np.testing.assert_allclose(target.act(raw), after, atol=1e-5)

@@ -21,12 +21,12 @@ import torch as th
 from gymnasium import spaces
 from safetensors import safe_open
 from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
-from stable_baselines3.sac.policies import SACPolicy
+from stable_baselines3.sac.policies import Actor, SACPolicy
 
 from multipolar_cli.training.config import ACTIVATIONS, resolve
 from multipolar_cli.envs import DEFAULT_PHYSICS, EnvFamily, get_family
 from multipolar_cli.errors import UserError
-from multipolar_cli.training.heads import MultipolarHead
+from multipolar_cli.training.heads import PRE_TANH_LIMIT, MultipolarHead
 from multipolar_cli.training.policies import MultipolarPolicy, MultipolarSACPolicy
 from multipolar_cli.zoo.sources import SourceActions, SourceBank, normalize_obs
 from multipolar_cli.zoo.refs import rebuild
@@ -53,10 +53,15 @@ class Target:
         return self.config["target"].get("physics", DEFAULT_PHYSICS)
 
     def __post_init__(self) -> None:
-        self._head = multipolar_ppo_head(self.policy) if self.bank is not None else None
+        self._head = multipolar_head(self.policy) if self.bank is not None else None
         if self._head is not None:
-            self._aux_net = self.policy.mlp_extractor.policy_net.nets[0] if self._head.state_aux else None
+            self._sac = isinstance(self.policy, SACPolicy)
+            branches = self.policy.actor.latent_pi if self._sac else self.policy.mlp_extractor.policy_net
+            self._aux_net = branches.nets[0] if self._head.state_aux else None
             self._agg, self._agg_version = None, None
+            if self._sac:  # the env's action bounds, to rescale A_t into SAC's [-1, 1] as MultipolarActor does
+                self._low = self.policy.actor.action_low.numpy()
+                self._high = self.policy.actor.action_high.numpy()
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Deterministic action(s) for raw observation(s) of shape (obs_dim,) or (N, obs_dim)."""
@@ -74,13 +79,19 @@ class Target:
         return action[0] if single else action
 
     def _act_multipolar(self, x: np.ndarray, a: np.ndarray) -> np.ndarray:
-        """MULTIPOLAR-PPO's deterministic action, Eq. 2 in NumPy: torch runs only F_aux (one MLP and its
+        """MULTIPOLAR's deterministic action with Eq. 2 in NumPy: torch runs only F_aux (one MLP and its
         last layer, the ops of a plain MLP's actor), because at batch 1 each torch op costs more than
         all of Eq. 2. Equal to `deterministic_action` up to float32 rounding (the order of the sum)."""
+        if self._sac:
+            a = 2.0 * (a - self._low) / (self._high - self._low) - 1.0
         f_agg = a.reshape(len(a), -1) @ self._agg_matrix()  # Eq. 2
+        if self._sac:  # pre-squash space, as heads.to_pre_tanh
+            f_agg = np.arctanh(np.clip(f_agg, -PRE_TANH_LIMIT, PRE_TANH_LIMIT))
         with th.no_grad():
             f_aux = self._head.aux(self._aux_net(th.from_numpy(x))) if self._aux_net else self._head.aux_bias
             f = f_agg + f_aux.numpy()  # Eq. 3
+        if self._sac:
+            return self.policy.unscale_action(np.tanh(f))
         space = self.policy.action_space
         return f.argmax(axis=1) if isinstance(space, spaces.Discrete) else np.clip(f, space.low, space.high)
 
@@ -111,11 +122,12 @@ def deterministic_action(policy: BasePolicy, obs: np.ndarray | dict[str, np.ndar
     return np.clip(f, space.low, space.high)
 
 
-def multipolar_ppo_head(policy: BasePolicy) -> MultipolarHead | None:
-    """The MULTIPOLAR head (Eq. 2-3) of a PPO target policy, or None (A2T, SAC, plain MLP)."""
-    if isinstance(policy, MultipolarPolicy) and type(policy.action_net) is MultipolarHead \
-            and not policy.action_net.pre_tanh:
+def multipolar_head(policy: BasePolicy) -> MultipolarHead | None:
+    """The MULTIPOLAR head (Eqs. 2-3) of a PPO or SAC target policy, or None (A2T, plain MLP)."""
+    if isinstance(policy, MultipolarPolicy) and type(policy.action_net) is MultipolarHead:
         return policy.action_net
+    if isinstance(policy, MultipolarSACPolicy) and type(policy.actor.mu) is MultipolarHead:
+        return policy.actor.mu
     return None
 
 
@@ -123,7 +135,10 @@ def policy_forward(policy: BasePolicy, obs: th.Tensor | dict[str, th.Tensor]) ->
     """The torch part of `deterministic_action` (also what the ONNX export traces): the logits, the
     Gaussian mean, or SAC's squashed mean in [-1, 1], before the output rule."""
     if isinstance(policy, SACPolicy):
-        return policy.actor(obs, deterministic=True)
+        actor = policy.actor
+        if type(actor) is Actor and not actor.use_sde:  # tanh(mean): no log-std layer, no distribution
+            return th.tanh(actor.mu(actor.latent_pi(actor.extract_features(obs, actor.features_extractor))))
+        return actor(obs, deterministic=True)
     return policy.action_net(policy.mlp_extractor.forward_actor(policy.extract_features(obs)))
 
 
