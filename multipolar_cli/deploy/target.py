@@ -88,7 +88,8 @@ class Target:
         if self._sac:  # pre-squash space, as heads.to_pre_tanh
             f_agg = np.arctanh(np.clip(f_agg, -PRE_TANH_LIMIT, PRE_TANH_LIMIT))
         with th.no_grad():
-            f_aux = self._head.aux(self._aux_net(th.from_numpy(x))) if self._aux_net else self._head.aux_bias
+            f_aux = self._head.aux(self._aux_net(th.from_numpy(x))) if self._aux_net is not None \
+                else self._head.aux_bias
             f = f_agg + f_aux.numpy()  # Eq. 3
         if self._sac:
             return self.policy.unscale_action(np.tanh(f))
