@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/throughput.py --quick --envs cartpole   # a first look (~1 min)
     .venv/bin/python benchmarks/throughput.py --quick                   # all four envs, K = 4 (~15 min)
-    .venv/bin/python benchmarks/throughput.py                           # K = 1, 4, 16, 64, 60 pairs each
+    .venv/bin/python benchmarks/throughput.py                           # K = 1, 4, 16, 64, 60 pairs (hours)
     .venv/bin/python benchmarks/throughput.py --envs cartpole --k 4,16,64 --json out.json
 
 Measurement. For each env and K, a plain model and a MULTIPOLAR model are built in this process
