@@ -1,7 +1,7 @@
 """Throughput of MULTIPOLAR against plain SB3 PPO/SAC: CPU time, interleaved pairs, a CI on the ratio.
 
     .venv/bin/python benchmarks/throughput.py --quick --envs cartpole   # a first look (~1 min)
-    .venv/bin/python benchmarks/throughput.py --quick                   # all four envs, K = 4 (~15 min)
+    .venv/bin/python benchmarks/throughput.py --quick                   # all four envs, K = 4 (~20 min)
     .venv/bin/python benchmarks/throughput.py                           # K = 1, 4, 16, 64, 60 pairs (hours)
     .venv/bin/python benchmarks/throughput.py --envs cartpole --k 4,16,64 --json out.json
 
