@@ -87,6 +87,13 @@ def cell(row: dict[str, Any], stat: Stat = MEAN, digits: int | None = None, sep:
     return text + (f", {row['wins']}/{row['n_pairs']} won" if stat is PAIRED else "")
 
 
+def _count(stat: Stat, by_at: dict[int, dict[str, Any]]) -> str:
+    """The row's count column; "-" for the baseline's own row of a comparison (nothing compared)."""
+    if all(cell(r, stat) == "baseline" for r in by_at.values()):
+        return "-"
+    return str(max(r[stat.count] for r in by_at.values()))
+
+
 def paired_cell(row: dict[str, Any]) -> str:
     return cell(row, PAIRED)
 
@@ -123,7 +130,7 @@ def to_markdown(rows: Sequence[dict[str, Any]], confidence: float = 0.95) -> str
             lines += [f"| env | method | {stat.count_name} | " + " | ".join(f"{b:,}" for b in budgets) + " |",
                       "|---|---|---|" + "---|" * len(budgets)]
             for g, by_at in table:
-                n = max(r[stat.count] for r in by_at.values())
+                n = _count(stat, by_at)
                 lines.append(f"| {env_label(g.env, g.physics)} | {label(g.method, g.k, g.design)} | {n} | "
                              + " | ".join(cell(by_at[b], stat) if b in by_at else "" for b in budgets) + " |")
             blocks.append("\n".join(lines) + "\n")
@@ -161,8 +168,8 @@ def to_rich(rows: Sequence[dict[str, Any]], title_text: str | None = None, confi
             for b in budgets:
                 t.add_column(f"{b:,} steps", justify="right")
             for g, by_at in table:
-                n = max(r[stat.count] for r in by_at.values())
-                t.add_row(env_label(g.env, g.physics), label(g.method, g.k, g.design), str(n),
+                n = _count(stat, by_at)
+                t.add_row(env_label(g.env, g.physics), label(g.method, g.k, g.design), n,
                           *(cell(by_at[b], stat) if b in by_at else "" for b in budgets))
             tables.append(t)
     return tables[0] if len(tables) == 1 else RichGroup(*tables)
