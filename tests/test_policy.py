@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch as th
 from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
@@ -168,3 +169,74 @@ def test_an_interrupted_run_leaves_nothing_behind(tmp_path):
     with pytest.raises(KeyboardInterrupt):
         training.run_transfer(job, interrupt)
     assert list(tmp_path.iterdir()) == []
+
+
+def _sac_pendulum(bank):
+    from stable_baselines3 import SAC
+
+    from multipolar_cli.training.policies import MultipolarSACPolicy
+
+    return SAC(MultipolarSACPolicy, pendulum_env(bank), learning_starts=20, batch_size=16, seed=0,
+               policy_kwargs=dict(net_arch=[16, 16]))
+
+
+def test_distributions_skip_torchs_checks_and_give_the_same_values(rng):
+    from stable_baselines3.common.distributions import make_proba_distribution
+    from torch.distributions import Distribution
+
+    for model in (PPO(MultipolarPolicy, cartpole_env(SourceBank([random_actor(rng) for _ in range(3)])), n_steps=16,
+                      seed=0),
+                  PPO(MultipolarPolicy, pendulum_env(SourceBank([random_actor(rng, 3, 1, output="clip")])),
+                      n_steps=16, seed=0)):
+        model.learn(32)
+        p = model.policy
+        t = obs_tensor(model, model.env.reset())
+        with th.no_grad():
+            dist = p.get_distribution(t).distribution
+            assert dist._validate_args is False
+            f = p.action_net(p.mlp_extractor.forward_actor(p.extract_features(t)))  # F(s_t), Eq. 3
+            checked = make_proba_distribution(model.action_space)  # SB3's own, with torch's checks
+            checked = (checked.proba_distribution(f) if p.action_dist.__class__.__name__.startswith("Categorical")
+                       else checked.proba_distribution(f, p.log_std)).distribution
+            assert checked._validate_args is not False
+            a = dist.sample()
+            assert th.equal(dist.log_prob(a), checked.log_prob(a)) and th.equal(dist.entropy(), checked.entropy())
+    sac = _sac_pendulum(SourceBank([random_actor(rng, 3, 1, output="tanh")]))
+    sac.learn(40)
+    sac.actor.action_log_prob(obs_tensor(sac, sac.env.reset()))
+    assert sac.actor.action_dist.distribution._validate_args is False
+    assert Distribution._validate_args is True  # torch's default for everyone else is untouched
+
+
+class PoisonAt(BaseCallback):
+    """Turns θ_agg into NaN in the middle of a rollout, as a diverging update would."""
+
+    def __init__(self, step: int):
+        super().__init__()
+        self.step = step
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps == self.step:
+            from multipolar_cli.training.jobs import transfer_head
+
+            with th.no_grad():
+                transfer_head(self.model).theta_agg.fill_(float("nan"))
+        return True
+
+
+@pytest.mark.parametrize("case", ["ppo-discrete", "ppo-continuous", "sac"])
+def test_nan_weights_mid_rollout_stop_the_run_as_diverged(rng, case):
+    from multipolar_cli.errors import UserError
+    from multipolar_cli.training.jobs import _learn
+
+    if case == "ppo-discrete":
+        model = PPO(MultipolarPolicy, cartpole_env(SourceBank([random_actor(rng) for _ in range(2)])), n_steps=16,
+                    seed=0)
+    elif case == "ppo-continuous":
+        model = PPO(MultipolarPolicy, pendulum_env(SourceBank([random_actor(rng, 3, 1, output="clip")])),
+                    n_steps=16, seed=0)
+    else:
+        model = _sac_pendulum(SourceBank([random_actor(rng, 3, 1, output="tanh")]))
+    with pytest.raises(UserError, match="^diverged after [0-9,]+ steps: NaN or infinite weights in "):
+        _learn(model, 3000, lambda steps, ret: None, extra=[PoisonAt(24)])
+    assert model.num_timesteps < 2100  # stopped at the next check, not at the end of the budget

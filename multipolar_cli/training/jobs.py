@@ -128,14 +128,15 @@ def deterministic_actor(model: BaseAlgorithm, cfg: TrainConfig) -> SourceActor:
 
 def _learn(model: BaseAlgorithm, timesteps: int, report: ProgressFn, extra: Sequence = ()) -> EpisodeLog:
     """Train; a run whose weights turn NaN/inf, or whose policy cannot even be evaluated any more
-    (torch's distributions refuse NaN parameters), ends with `UserError("diverged ...")`."""
+    (torch refuses NaN parameters: SB3's MlpPolicy's distributions check them, and sampling from NaN
+    probabilities fails), ends with `UserError("diverged ...")`."""
     episodes = EpisodeLog()
     try:
         model.learn(total_timesteps=timesteps, callback=[episodes, Progress(report, episodes), FiniteWeights(),
                                                          *extra])
     except Diverged as e:
         raise UserError(f"{e} (status failed; try a smaller learning_rate)") from None
-    except ValueError as e:
+    except (ValueError, RuntimeError) as e:
         bad = nonfinite_parameters(model.policy)
         if not bad:
             raise

@@ -20,11 +20,13 @@ from typing import Any
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.distributions import CategoricalDistribution, DiagGaussianDistribution, Distribution
 from stable_baselines3.common.policies import ActorCriticPolicy, ContinuousCritic
 from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, create_mlp
 from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN, Actor, SACPolicy
 from torch import nn
+from torch.distributions import Distribution as TorchDistribution
 
 from multipolar_cli.training.heads import METHODS, policy_branches
 
@@ -56,6 +58,32 @@ def preprocess_sources_obs(obs: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
     """SB3's `preprocess_obs` for {"obs": s_t, "sources": A_t}, both flat float boxes (SourceActions),
     where it is `.float()` per key: without its per-key dispatch, a share of each forward at batch 8."""
     return {"obs": obs["obs"].float(), "sources": obs["sources"].float()}
+
+
+def unchecked(dist: Distribution) -> Distribution:
+    """The same SB3 distribution, building its torch distribution with validate_args=False.
+
+    torch checks every parameter and every sample against its constraint by default: about ten small
+    ops per forward, 40 % of a Categorical's cost at batch 8. The values are the same without them.
+    What the checks would catch, NaN parameters from diverged weights, `FiniteWeights` catches at its
+    next check, and `jobs._learn` reports as a divergence. Others (gSDE's) are left as they are.
+    """
+    if not isinstance(dist, (CategoricalDistribution, DiagGaussianDistribution)):  # (squashed: a subclass)
+        return dist
+    build = dist.proba_distribution
+
+    def proba_distribution(*args, **kwargs):
+        default = TorchDistribution._validate_args
+        TorchDistribution.set_default_validate_args(False)
+        try:
+            build(*args, **kwargs)
+        finally:
+            TorchDistribution.set_default_validate_args(default)
+        dist.distribution._validate_args = False  # log_prob reads the instance's flag when it is called
+        return dist
+
+    dist.proba_distribution = proba_distribution
+    return dist
 
 
 def _check_obs_space(observation_space: spaces.Space) -> None:
@@ -140,6 +168,7 @@ class MultipolarPolicy(ActorCriticPolicy):
         # (theta_agg = 1, last layers with gain 0.01) must survive, so it comes after.
         self.action_net = self.head_class(self.mlp_extractor.hidden_dim_pi, k, d,
                                           discrete=isinstance(self.action_space, spaces.Discrete), **self.head_options)
+        self.action_dist = unchecked(self.action_dist)
         self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
 
     def extract_features(self, obs: dict[str, th.Tensor], features_extractor: BaseFeaturesExtractor | None = None):
@@ -179,6 +208,7 @@ class MultipolarActor(Actor):
         self.mu = head_class(hidden, k, d, pre_tanh=True, **options)
         # log-std from the first branch's features (the base / F_aux network), or s_t without one
         self.log_std = nn.Linear(hidden or obs_dim, d)
+        self.action_dist = unchecked(self.action_dist)
         self.register_buffer("action_low", th.as_tensor(action_space.low, dtype=th.float32))
         self.register_buffer("action_high", th.as_tensor(action_space.high, dtype=th.float32))
 
