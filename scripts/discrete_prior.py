@@ -68,7 +68,8 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    rows = [decompose(r, args.episodes, args.seed) for r in args.runs]
+    # a sweep still running leaves unfinished `.partial-*` folders beside the finished ones
+    rows = [decompose(r, args.episodes, args.seed) for r in args.runs if ".partial" not in r.name]
     print("| run | states | mean F_agg gap | mean F_aux gap | argmax F = argmax F_agg | theta_agg range |")
     print("|---|---|---|---|---|---|")
     for r in rows:
