@@ -382,3 +382,22 @@ def test_report_warns_once_per_reason_and_never_crashes(tmp_path):
     proc = run_cli("report", str(only_bad))
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert "no finished runs" in proc.stderr and "status failed" in proc.stderr
+
+
+def test_targets_option_counts_only_runs_on_those_targets(tmp_path):
+    from tests.conftest import run_cli
+
+    for target, ret in ((8, 10.0), (9, 20.0), (12, 40.0)):
+        for method in ("mlp", "multipolar"):
+            write_run(tmp_path, f"{method}-{target}", [(8, 0, ret + (method == "mlp"), 8)], method=method,
+                      k=0 if method == "mlp" else 4, target=target, trained_steps=8)
+    proc = run_cli("report", str(tmp_path), "--at", "8", "--format", "json", "--targets", "8-9", check=True)
+    rows = json.loads(proc.stdout)
+    assert {r["n_runs"] for r in rows} == {2} and {r["mean"] for r in rows} == {15.0, 16.0}
+    proc = run_cli("report", str(tmp_path), "--at", "8", "--format", "json", "--targets", "12,8", "--paired", "mlp",
+                   check=True)
+    (row,) = json.loads(proc.stdout)
+    assert row["n_pairs"] == 2 and row["mean_diff"] == pytest.approx(-1.0) and row["wins"] == 0
+    bad = run_cli("report", str(tmp_path), "--targets", "30")
+    assert bad.returncode == 2 and bad.stderr.strip().startswith("error: --targets: no finished run")
+    assert len(bad.stderr.strip().splitlines()) == 1

@@ -76,6 +76,8 @@ def report(
                                       "CIs).")] = 0,
     plot: Annotated[Optional[Path], typer.Option("--plot", help="Also save learning curves (mean ± 1 s.e., "
                                                  "the paper's Figure 3) to this image file.")] = None,
+    targets: Annotated[Optional[str], typer.Option("--targets", help="Only runs on these target instances, e.g. "
+                                                   "8-19 (the targets a sweep still running has finished).")] = None,
 ) -> None:
     """Mean training return per env x method x K with 95% pivotal bootstrap CIs (the paper's Table 7).
 
@@ -101,6 +103,7 @@ def report(
         raise UserError(f"--stats: unknown statistic {unknown[0]!r} (mean, iqm)")
     if paired is not None and (chosen != ["mean"] or poi is not None):
         raise UserError("--paired compares mean differences: use it without --stats and --poi")
+    wanted = set(parse_ints(targets, "--targets")) if targets is not None else None
     if resamples < 100:
         raise UserError("--resamples must be at least 100")
     if not 0 < confidence < 1:
@@ -116,6 +119,10 @@ def report(
         )
 
         loaded = _load(runs)
+        if wanted is not None:
+            loaded = [r for r in loaded if r.target in wanted]
+            if not loaded:
+                raise UserError(f"--targets: no finished run in {runs} is on target {targets}")
         if paired is not None:
             rows = rep.paired(loaded, paired, budgets, resamples, confidence, seed, cis=cis)
         else:
