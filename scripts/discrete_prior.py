@@ -6,7 +6,10 @@ instance; on the states it visits the script prints, per run: the mean |logit ga
 F_aux (the gap between the best and the second-best action's logit), how often the argmax of F
 agrees with the argmax of F_agg alone, and the range of theta_agg.
 
-    .venv/bin/python scripts/discrete_prior.py runs/table7/cartpole-original/cartpole-multipolar-k4-*
+    .venv/bin/python scripts/discrete_prior.py results/table7/cartpole-original/cartpole-multipolar-k4-*
+
+It needs each run's trained weights (policy.safetensors), which the committed results/ folders do
+not keep: it reads the runs of a sweep made on this machine (the folders the sweep wrote into).
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@
 #   scripts/reproduce-table7.sh            # the README's tables: 16 targets x 2 sets x 2 seeds per env
 #   scripts/reproduce-table7.sh --quick    # every step at a tiny budget, own tiny pools (a few minutes)
 #
-# Resumable: a rerun skips finished runs. RUNS (default runs/table7) holds the run folders; set
+# Resumable: a rerun skips finished runs. RUNS (default results/table7) holds the run folders; set
 # SETS=3 SEEDS=1,2,3 for the paper's 3 x 3; JOBS (default 2) runs in parallel.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -39,7 +39,7 @@ if [ "${1:-}" = "--quick" ]; then
   exit 0
 fi
 
-RUNS=${RUNS:-runs/table7}
+RUNS=${RUNS:-results/table7}
 SETS=${SETS:-2}
 SEEDS=${SEEDS:-1,2}
 start=$(date +%s)
