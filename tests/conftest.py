@@ -1,12 +1,14 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from filelock import FileLock
 
 from multipolar_cli.training.runner import set_threads
 
@@ -32,14 +34,24 @@ def rng() -> np.random.Generator:
 
 @pytest.fixture(scope="session")
 def tiny_zoo(tmp_path_factory) -> dict:
-    """A small real zoo: CartPole sources on instances 0-3 and one Acrobot source, 1024 steps each."""
-    root = tmp_path_factory.mktemp("tinyzoo")
+    """A small real zoo: CartPole sources on instances 0-3 and one Acrobot source, 1024 steps each.
+
+    Built once per test session and shared by the pytest-xdist workers: the first worker to take the
+    lock trains it, the others wait and read it (the zoo is only read by the tests)."""
+    shared = tmp_path_factory.getbasetemp().parent  # the same folder for every worker of one session
+    root = shared / "tinyzoo"
     cp, ac, zoo = root / "cp.json", root / "ac.json", root / "zoo"
-    run_cli("sample-envs", "cartpole", "-n", "6", "--seed", "3", "-o", str(cp), check=True)
-    run_cli("sample-envs", "acrobot", "-n", "2", "--seed", "3", "-o", str(ac), check=True)
-    run_cli("train-source", "--instances", str(cp), "--ids", "0-3", "--seeds", "1", "--timesteps", "1024",
-            "--zoo", str(zoo), check=True)
-    run_cli("train-source", "--instances", str(ac), "--ids", "0", "--seeds", "1", "--timesteps", "1024",
-            "--zoo", str(zoo), "--set", "n_envs=4", "--set", "n_steps=64", "--set", "batch_size=64", check=True)
+    with FileLock(str(shared / "tinyzoo.lock")):
+        if not (root / "complete").is_file():
+            shutil.rmtree(root, ignore_errors=True)
+            root.mkdir()
+            run_cli("sample-envs", "cartpole", "-n", "6", "--seed", "3", "-o", str(cp), check=True)
+            run_cli("sample-envs", "acrobot", "-n", "2", "--seed", "3", "-o", str(ac), check=True)
+            run_cli("train-source", "--instances", str(cp), "--ids", "0-3", "--seeds", "1", "--timesteps", "1024",
+                    "--zoo", str(zoo), check=True)
+            run_cli("train-source", "--instances", str(ac), "--ids", "0", "--seeds", "1", "--timesteps", "1024",
+                    "--zoo", str(zoo), "--set", "n_envs=4", "--set", "n_steps=64", "--set", "batch_size=64",
+                    check=True)
+            (root / "complete").write_text("")
     return {"root": root, "cartpole": cp, "acrobot": ac, "zoo": zoo,
             "sources": [f"cartpole-i{i}-s1" for i in range(4)], "acrobot_source": "acrobot-i0-s1"}

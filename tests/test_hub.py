@@ -20,6 +20,8 @@ from multipolar_cli.zoo.store import Zoo, env_spaces, load_source, save_source
 from tests.conftest import run_cli
 from tests.hub_server import HubServer
 
+pytestmark = pytest.mark.xdist_group("test_hub")  # on one xdist worker: the module's Hub server, made once
+
 REPO = "test-org/cartpole-sources"
 
 

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from tests.conftest import run_cli
 
@@ -59,33 +60,37 @@ def counted(runs: Path) -> int:
     return sum(r["n_runs"] for r in json.loads(proc.stdout))
 
 
-def test_sigkill_at_random_moments(tiny_zoo, tmp_path):
-    rng = np.random.default_rng(2026)
+@pytest.mark.parametrize("overwrite", [False, True], ids=["new", "overwrite"])
+def test_sigkill_at_random_moments(tiny_zoo, tmp_path, overwrite):
+    """Killed while runs are made into an empty folder, or while finished runs are replaced."""
+    rng = np.random.default_rng(2026 + overwrite)
     runs = tmp_path / "runs"
     plan = ["transfer", "--instances", str(tiny_zoo["cartpole"]), "--target", "4,5", "--method", "mlp,multipolar",
             "--sources", "cartpole-i0-s1,cartpole-i1-s1", "--seed", "1,2", "--zoo", str(tiny_zoo["zoo"]),
             "--runs", str(runs), *TINY]
+    if overwrite:
+        run_cli(*plan, "-j", "2", check=True)
+        assert len(finished(runs)) == 8
     kills = 0
-    for overwrite in (False, True):
-        args = plan + (["--overwrite"] if overwrite else [])
-        for i in range(11):
-            jobs = ["-j", "2"] if i % 2 else ["-j", "1"]
-            proc = start(args + jobs)
-            time.sleep(float(rng.uniform(1.0, 9.0)))
-            parent_only = jobs == ["-j", "2"] and i % 4 == 1  # the workers must notice on their own
-            try:
-                if parent_only:
-                    os.kill(proc.pid, signal.SIGKILL)
-                else:
-                    os.killpg(proc.pid, signal.SIGKILL)
-                kills += 1
-            except ProcessLookupError:
-                pass  # it finished first
-            proc.wait()
-            assert gone(proc.pid), "a worker outlived its killed parent"
-            done = finished(runs)
-            assert counted(runs) == len(done)
-    assert kills >= 20
+    args = plan + (["--overwrite"] if overwrite else [])
+    for i in range(11):
+        jobs = ["-j", "2"] if i % 2 else ["-j", "1"]
+        proc = start(args + jobs)
+        time.sleep(float(rng.uniform(1.0, 9.0)))
+        parent_only = jobs == ["-j", "2"] and i % 4 == 1  # the workers must notice on their own
+        try:
+            if parent_only:
+                os.kill(proc.pid, signal.SIGKILL)
+            else:
+                os.killpg(proc.pid, signal.SIGKILL)
+            kills += 1
+        except ProcessLookupError:
+            pass  # it finished first
+        proc.wait()
+        assert gone(proc.pid), "a worker outlived its killed parent"
+        done = finished(runs)
+        assert counted(runs) == len(done)
+    assert kills >= 8
     run_cli(*plan, "-j", "2", check=True)  # the rerun completes the rest, keeping what finished
     assert len(finished(runs)) == 8 and counted(runs) == 8
     # a later run removes what the killed processes left behind

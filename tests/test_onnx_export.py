@@ -28,6 +28,8 @@ from multipolar_cli.zoo.store import Zoo, save_source
 from tests.conftest import run_cli
 from tests.test_sources_zoo import meta_for, random_actor, trained
 
+pytestmark = pytest.mark.xdist_group("test_onnx_export")  # on one xdist worker: the module's exported targets, made once
+
 PPO_TINY = {"n_envs": 2, "n_steps": 32, "batch_size": 64}
 # name: (env, method, sources, overrides, steps)
 CASES = {

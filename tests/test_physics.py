@@ -11,6 +11,8 @@ from multipolar_cli.envs import get_family
 from multipolar_cli.envs.instances import read, sample
 from tests.conftest import run_cli
 
+pytestmark = pytest.mark.xdist_group("test_physics")  # on one xdist worker: the module's rollouts, made once
+
 CARTPOLE = get_family("cartpole")
 
 

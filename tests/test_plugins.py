@@ -16,6 +16,8 @@ from multipolar_cli.errors import UserError
 from tests.conftest import run_cli
 from tests.test_cli import assert_user_error
 
+pytestmark = pytest.mark.xdist_group("test_plugins")  # on one xdist worker: the plugin packages it pip-installs, once
+
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "multipolar-pendulum"
 

@@ -30,6 +30,8 @@ from multipolar_cli.zoo.refs import resolve_all
 from multipolar_cli.zoo.store import Zoo
 from tests.conftest import run_cli
 
+pytestmark = pytest.mark.xdist_group("test_ray_backend")  # on one xdist worker: the module's local Ray instance, made once
+
 TINY = ["--set", "n_envs=2", "--set", "n_steps=64", "--set", "batch_size=64"]
 SCRATCH = Path(tempfile.gettempdir()) / "multipolar-ray"  # where tasks train (ray_backend._scratch)
 

@@ -20,6 +20,8 @@ from multipolar_cli.zoo.store import Zoo
 from tests.conftest import run_cli
 from tests.test_sources_zoo import random_actor
 
+pytestmark = pytest.mark.xdist_group("test_refs")  # on one xdist worker: its module-scoped fixtures, made once
+
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "multipolar-controllers"
 
 

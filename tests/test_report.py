@@ -401,3 +401,16 @@ def test_targets_option_counts_only_runs_on_those_targets(tmp_path):
     bad = run_cli("report", str(tmp_path), "--targets", "30")
     assert bad.returncode == 2 and bad.stderr.strip().startswith("error: --targets: no finished run")
     assert len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_figure_curves_draws_only_the_targets_asked_for(tmp_path):
+    from tests.conftest import run_cli
+
+    for target in (8, 9):
+        write_run(tmp_path, f"mlp-{target}", [(8, 0, 10.0, 8)], method="mlp", k=0, target=target, trained_steps=8)
+    out = tmp_path / "curves.png"
+    proc = run_cli("figure", "curves", str(tmp_path), "-o", str(out), "--targets", "9", check=True)
+    assert out.stat().st_size > 0 and "learning curves saved" in proc.stderr
+    bad = run_cli("figure", "curves", str(tmp_path), "-o", str(tmp_path / "none.png"), "--targets", "12")
+    assert bad.returncode == 2 and bad.stderr.strip().startswith("error: --targets: no finished run")
+    assert not (tmp_path / "none.png").exists()
