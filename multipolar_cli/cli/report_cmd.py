@@ -29,8 +29,13 @@ figure_app = typer.Typer(help="The paper's figures as PNG (or PDF, SVG).\n\n"
 app.add_typer(figure_app, name="figure")
 
 
-def _load(runs: Path) -> list[Run]:
-    """The runs that count, with a warning per reason for every folder that does not."""
+TargetsOpt = Annotated[Optional[str], typer.Option("--targets", help="Only runs on these target instances, e.g. "
+                                                 "8-19 (the targets a sweep still running has finished).")]
+
+
+def _load(runs: Path, targets: str | None = None) -> list[Run]:
+    """The runs that count (on `targets` only, if given), with a warning per reason for every folder that
+    does not."""
     from multipolar_cli.report.runs import Skipped, load_runs
     from multipolar_cli.report.stats import mixed_groups
 
@@ -47,6 +52,13 @@ def _load(runs: Path) -> list[Run]:
         _warn(f"skipped {len(folders)} run folder(s): {reason}, e.g. {e.path}" + (f" ({e.detail})" if e.detail else ""))
     for group in mixed_groups(loaded):
         _warn(f"{group} pools runs with different hyperparameters, budgets or instance files")
+    if targets is not None:
+        from multipolar_cli.errors import UserError
+
+        wanted = set(parse_ints(targets, "--targets"))
+        loaded = [r for r in loaded if r.target in wanted]
+        if not loaded:
+            raise UserError(f"--targets: no finished run in {runs} is on target {targets}")
     return loaded
 
 
@@ -76,8 +88,7 @@ def report(
                                       "CIs).")] = 0,
     plot: Annotated[Optional[Path], typer.Option("--plot", help="Also save learning curves (mean ± 1 s.e., "
                                                  "the paper's Figure 3) to this image file.")] = None,
-    targets: Annotated[Optional[str], typer.Option("--targets", help="Only runs on these target instances, e.g. "
-                                                   "8-19 (the targets a sweep still running has finished).")] = None,
+    targets: TargetsOpt = None,
 ) -> None:
     """Mean training return per env x method x K with 95% pivotal bootstrap CIs (the paper's Table 7).
 
@@ -103,7 +114,8 @@ def report(
         raise UserError(f"--stats: unknown statistic {unknown[0]!r} (mean, iqm)")
     if paired is not None and (chosen != ["mean"] or poi is not None):
         raise UserError("--paired compares mean differences: use it without --stats and --poi")
-    wanted = set(parse_ints(targets, "--targets")) if targets is not None else None
+    if targets is not None:
+        parse_ints(targets, "--targets")  # refused before the runs are read
     if resamples < 100:
         raise UserError("--resamples must be at least 100")
     if not 0 < confidence < 1:
@@ -118,11 +130,7 @@ def report(
             stats as rep,  # numpy and safetensors: after the child has started
         )
 
-        loaded = _load(runs)
-        if wanted is not None:
-            loaded = [r for r in loaded if r.target in wanted]
-            if not loaded:
-                raise UserError(f"--targets: no finished run in {runs} is on target {targets}")
+        loaded = _load(runs, targets)
         if paired is not None:
             rows = rep.paired(loaded, paired, budgets, resamples, confidence, seed, cis=cis)
         else:
@@ -158,6 +166,7 @@ def figure_curves(
     runs: Annotated[Path, typer.Argument(help="Folder holding run folders (searched recursively).")],
     output: OutOpt,
     bins: Annotated[int, typer.Option("--bins", min=2, max=1000, help="Step bins along the x axis.")] = 50,
+    targets: TargetsOpt = None,
 ) -> None:
     """Learning curves (the paper's Figure 3): mean training return over env steps, ± 1 standard error,
     one panel per env, one line per method, K and design.
@@ -167,7 +176,7 @@ def figure_curves(
     from multipolar_cli.report.figures import check_image_path, plot_learning_curves
 
     check_image_path(output, "--output")
-    err.print(f"learning curves saved to {plot_learning_curves(_load(runs), output, bins)}")
+    err.print(f"learning curves saved to {plot_learning_curves(_load(runs, targets), output, bins)}")
 
 
 @figure_app.command("sources")
