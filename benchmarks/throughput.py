@@ -27,6 +27,9 @@ statistics where the env's preset normalises (as the zoo's): speed does not depe
 Acting: deterministic actions of a target (`Target.act`: its normalisation, the K sources, the
 policy) against a plain MLP target of the same size through the same `Target.act`, for a batch of
 1 and of 1,024 raw observations; also interleaved pairs of CPU-timed blocks, median ratio and CI.
+A second reference is what an SB3 user calls to act with that plain MLP: VecNormalize's arithmetic,
+then `policy.predict(obs, deterministic=True)` (the "SB3 predict" column). `Target.act` of a plain
+MLP is leaner than that, so the first ratio is the stricter one; the goal is checked on it.
 """
 
 from __future__ import annotations
@@ -46,7 +49,7 @@ from multipolar_cli.envs import get_family
 from multipolar_cli.training.config import resolve
 from multipolar_cli.training.jobs import build_model, make_venv
 from multipolar_cli.training.runner import set_threads
-from multipolar_cli.zoo.sources import SourceActor, SourceBank
+from multipolar_cli.zoo.sources import SourceActor, SourceBank, normalize_obs
 
 ENVS = ("cartpole", "acrobot", "hopper", "lunarlander")
 # env steps per timed chunk: one rollout + update (PPO; rounded up to whole rollouts), or a few hundred SAC
@@ -216,7 +219,15 @@ def acting_pairs(env: str, k: int, batch: int, pairs: int, block_s: float, log) 
     (mlp, obs_dim), (target, _) = make_target(env, 0), make_target(env, k)
     raw = np.random.default_rng(0).normal(size=(batch, obs_dim)).astype(np.float32)
     obs = raw[0] if batch == 1 else raw  # batch 1: one observation, as an agent acting in an env passes it
-    target.act(obs), mlp.act(obs)
+
+    class SB3Predict:  # the plain MLP as an SB3 user acts with it: normalise as VecNormalize, then predict
+        def act(self, o):
+            if mlp.obs_mean is not None:
+                o = normalize_obs(o, mlp.obs_mean, np.sqrt(mlp.obs_var + mlp.obs_epsilon), mlp.obs_clip)
+            return mlp.policy.predict(o, deterministic=True)[0]
+
+    sb3 = SB3Predict()
+    target.act(obs), mlp.act(obs), sb3.act(obs)
     n, t0 = 0, time.process_time()
     while time.process_time() - t0 < block_s / 4:  # calls per block: ~block_s of CPU for the target
         target.act(obs)
@@ -227,16 +238,20 @@ def acting_pairs(env: str, k: int, batch: int, pairs: int, block_s: float, log) 
         for _ in range(n):
             t.act(obs)
 
-    t_mlp, t_target = [], []
+    t_mlp, t_target, t_sb3 = [], [], []
     for i in range(pairs):
-        order = [(mlp, t_mlp), (target, t_target)]
+        order = [(mlp, t_mlp), (target, t_target), (sb3, t_sb3)]
         for t, times in (order if i % 2 == 0 else order[::-1]):
             times.append(cpu_seconds(lambda: block(t)))
     ratios = [a / b for a, b in zip(t_mlp, t_target)]
     med, lo, hi = bootstrap_median(ratios)
-    log(f"{env} acting K={k} batch {batch}: ratio {med:.3f} ({lo:.3f}-{hi:.3f})")
+    sb3_med, sb3_lo, sb3_hi = bootstrap_median([a / b for a, b in zip(t_sb3, t_target)])
+    log(f"{env} acting K={k} batch {batch}: ratio {med:.3f} ({lo:.3f}-{hi:.3f}); "
+        f"to SB3 predict {sb3_med:.3f} ({sb3_lo:.3f}-{sb3_hi:.3f})")
     return {"env": env, "K": k, "batch": batch, "mlp_actions_per_cpu_s": n * batch / float(np.median(t_mlp)),
             "actions_per_cpu_s": n * batch / float(np.median(t_target)), "ratio": med, "ci_low": lo, "ci_high": hi,
+            "sb3_predict_actions_per_cpu_s": n * batch / float(np.median(t_sb3)),
+            "sb3_ratio": sb3_med, "sb3_ci_low": sb3_lo, "sb3_ci_high": sb3_hi,
             "goal": ACT_GOAL if batch == 1 and k <= 16 else None, "ratios": [round(r, 4) for r in ratios]}
 
 
@@ -290,14 +305,16 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['plain_steps_per_cpu_s']:>9,.0f}{r['steps_per_cpu_s']:>9,.0f}{r['ratio']:>7.3f}"
               f"{r['ci_low']:>8.3f}-{r['ci_high']:.3f}{goal:>6}  {verdict(r)}")
     if results["acting"]:
-        print("\nacting: Target.act actions per CPU second, K sources + policy vs a plain MLP target of the same size")
-        print(f"{'env':<13}{'K':>3}{'batch':>6}{'MLP/s':>12}{'target/s':>12}{'ratio':>7}{'95% CI':>15}{'goal':>6}"
-              f"  verdict")
+        print("\nacting: Target.act actions per CPU second, K sources + policy vs a plain MLP target of the same size"
+              "\n(ratio, goal and verdict), and vs that MLP acting through SB3's predict (ratio SB3)")
+        print(f"{'env':<13}{'K':>3}{'batch':>6}{'MLP/s':>12}{'SB3/s':>12}{'target/s':>12}{'ratio':>7}{'95% CI':>15}"
+              f"{'ratio SB3':>10}{'95% CI':>15}{'goal':>6}  verdict")
         for r in results["acting"]:
             goal = f"{r['goal']:.2f}" if r["goal"] else ""
             print(f"{r['env']:<13}{r['K']:>3}{r['batch']:>6}{r['mlp_actions_per_cpu_s']:>12,.0f}"
-                  f"{r['actions_per_cpu_s']:>12,.0f}{r['ratio']:>7.3f}{r['ci_low']:>8.3f}-{r['ci_high']:.3f}"
-                  f"{goal:>6}  {verdict(r)}")
+                  f"{r['sb3_predict_actions_per_cpu_s']:>12,.0f}{r['actions_per_cpu_s']:>12,.0f}"
+                  f"{r['ratio']:>7.3f}{r['ci_low']:>8.3f}-{r['ci_high']:.3f}"
+                  f"{r['sb3_ratio']:>10.3f}{r['sb3_ci_low']:>8.3f}-{r['sb3_ci_high']:.3f}{goal:>6}  {verdict(r)}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)
