@@ -38,7 +38,9 @@ def tiny_zoo(tmp_path_factory) -> dict:
 
     Built once per test session and shared by the pytest-xdist workers: the first worker to take the
     lock trains it, the others wait and read it (the zoo is only read by the tests)."""
-    shared = tmp_path_factory.getbasetemp().parent  # the same folder for every worker of one session
+    shared = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):  # a worker's basetemp is <session's basetemp>/popen-gwN
+        shared = shared.parent
     root = shared / "tinyzoo"
     cp, ac, zoo = root / "cp.json", root / "ac.json", root / "zoo"
     with FileLock(str(shared / "tinyzoo.lock")):
