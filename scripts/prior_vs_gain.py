@@ -110,11 +110,14 @@ def main() -> None:
         lo, hi = g[v <= np.median(v)], g[v > np.median(v)]
         print(f"| {method} | {len(cs)} | {' | '.join(cols)} | {lo.mean():+.1f} (n={len(lo)}) | "
               f"{hi.mean():+.1f} (n={len(hi)}) |")
-    sets = list(profiles.values())
-    print(f"\n{len(sets)} (target, source set) pairs: vote return median {np.median([s['vote_return'] for s in sets]):.0f} "
-          f"(range {min(s['vote_return'] for s in sets):.0f}-{max(s['vote_return'] for s in sets):.0f}), "
-          f"best single source median {np.median([s['best_source'] for s in sets]):.0f}, "
-          f"sources unanimous on {np.mean([s['unanimous'] for s in sets]):.0%} of the vote's states")
+    for label, sets in (("source sets", [v for k, v in profiles.items() if len(k[1]) > 1]),
+                        ("single sources (RPL)", [v for k, v in profiles.items() if len(k[1]) == 1])):
+        if sets:
+            votes = [s["vote_return"] for s in sets]
+            print(f"{len(sets)} (target, {label}): vote return median {np.median(votes):.0f} "
+                  f"(range {min(votes):.0f}-{max(votes):.0f}), best single source median "
+                  f"{np.median([s['best_source'] for s in sets]):.0f}, sources unanimous on "
+                  f"{np.mean([s['unanimous'] for s in sets]):.0%} of the vote's states")
     if args.json:
         args.json.write_text(json.dumps(cells, indent=1))
 
