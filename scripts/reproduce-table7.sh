@@ -6,8 +6,9 @@
 #   scripts/reproduce-table7.sh            # the README's tables: 16 targets x 2 sets x 2 seeds per env
 #   scripts/reproduce-table7.sh --quick    # every step at a tiny budget, own tiny pools (a few minutes)
 #
-# Resumable: a rerun skips finished runs. RUNS (default results/table7) holds the run folders; set
-# SETS=3 SEEDS=1,2,3 for the paper's 3 x 3; JOBS (default 2) runs in parallel.
+# Resumable: a rerun skips finished runs. RUNS (default results/table7, the committed runs behind the
+# README: a clone then only trains what is missing) holds the run folders; RUNS=runs/table7 trains
+# every run again, to check ours. SETS=3 SEEDS=1,2,3 for the paper's 3 x 3; JOBS (default 2) in parallel.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 M=${MULTIPOLAR:-$([ -x .venv/bin/multipolar ] && echo .venv/bin/multipolar || echo multipolar)}
