@@ -36,9 +36,11 @@ TargetsOpt = Annotated[Optional[str], typer.Option("--targets", help="Only runs 
 def _load(runs: Path, targets: str | None = None) -> list[Run]:
     """The runs that count (on `targets` only, if given), with a warning per reason for every folder that
     does not."""
+    from multipolar_cli.errors import UserError
     from multipolar_cli.report.runs import Skipped, load_runs
     from multipolar_cli.report.stats import mixed_groups
 
+    wanted = set(parse_ints(targets, "--targets")) if targets is not None else None  # refused before reading
     skipped: list[Skipped] = []
     duplicates: list[str] = []
     loaded = load_runs(runs, skipped, duplicates)
@@ -50,15 +52,12 @@ def _load(runs: Path, targets: str | None = None) -> list[Run]:
     for reason, folders in by_reason.items():  # one line per reason, with an example
         e = folders[0]
         _warn(f"skipped {len(folders)} run folder(s): {reason}, e.g. {e.path}" + (f" ({e.detail})" if e.detail else ""))
-    for group in mixed_groups(loaded):
-        _warn(f"{group} pools runs with different hyperparameters, budgets or instance files")
-    if targets is not None:
-        from multipolar_cli.errors import UserError
-
-        wanted = set(parse_ints(targets, "--targets"))
+    if wanted is not None:
         loaded = [r for r in loaded if r.target in wanted]
         if not loaded:
             raise UserError(f"--targets: no finished run in {runs} is on target {targets}")
+    for group in mixed_groups(loaded):  # of the runs that are reported
+        _warn(f"{group} pools runs with different hyperparameters, budgets or instance files")
     return loaded
 
 
@@ -115,7 +114,7 @@ def report(
     if paired is not None and (chosen != ["mean"] or poi is not None):
         raise UserError("--paired compares mean differences: use it without --stats and --poi")
     if targets is not None:
-        parse_ints(targets, "--targets")  # refused before the runs are read
+        parse_ints(targets, "--targets")  # refused before the CI worker starts
     if resamples < 100:
         raise UserError("--resamples must be at least 100")
     if not 0 < confidence < 1:
