@@ -1,14 +1,24 @@
 """Does a transfer method's gain over `mlp` follow what its sources can do on the target?
 
 For every (target, source set) of a sweep over a discrete env, the script rolls out on the target
-instance (in its recorded physics) the policy an untrained MULTIPOLAR starts from: theta_agg = 1,
-F_aux = 0, so the logits are the mean of the sources' one-hot actions, and acting greedily is a
-majority vote of the sources (ties broken at random, seeded). It records that vote's mean return
-and how often the sources are unanimous on the states it visits, and the best single source's
-return. Then it pairs each method's run with the `mlp` run of the same target and seed and prints,
-per method, the rank correlation (Spearman) of the gain with each of those, and the mean gain when
-the vote is good and when it is poor. Only config.json and the episodes are read from the runs (the
-committed results/ folders suffice); the sources come from the zoo the runs name.
+instance (in its recorded physics) the greedy form of the policy an untrained MULTIPOLAR starts
+from: with theta_agg = 1 and F_aux = 0 its logits are the mean of the sources' one-hot actions, and
+acting greedily on them is a majority vote of the sources (ties broken at random, seeded; the
+untrained policy itself samples from softmax(vote), whose logit gap is at most 1, so it is weaker).
+It records that vote's mean return, how often the sources are unanimous on the states it visits,
+and each single source's return. Then it pairs each method's run with the `mlp` run of the same
+env, physics, target and seed, averages the gain over seeds per (target, source set), and prints
+per env and method the rank correlation (Spearman) of that gain with the vote's and the best
+source's return, and the mean gain where the vote is below and at or above its median. The
+p-values treat the source sets as independent; the two sets of a target share its `mlp` runs.
+
+With `--final`, run folders that still hold their trained weights (`policy.safetensors`: the
+folders a sweep wrote on this machine, not the committed results/ copies) are also evaluated
+deterministically at the end of training, and the final gap to `mlp` is split the same way.
+
+Only config.json and the episodes are needed otherwise (the committed results/ folders suffice).
+The sources are read from `--zoo` (default: the shipped zoo), and each must have the content hash
+the run recorded.
 
     .venv/bin/python scripts/prior_vs_gain.py results/table7/cartpole --at 50000
 """
@@ -17,11 +27,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 from scipy import stats
 
+from multipolar_cli.deploy.evaluate import episode_returns, source_policy
 from multipolar_cli.envs import get_family
 from multipolar_cli.report.runs import load_runs
 from multipolar_cli.report.stats import score_at
@@ -29,40 +42,46 @@ from multipolar_cli.zoo.sources import SourceBank
 from multipolar_cli.zoo.store import Zoo, shipped_zoo
 
 
-def rollouts(env, act, episodes: int, seed: int) -> tuple[float, list[np.ndarray]]:
-    returns, states = [], []
-    for ep in range(episodes):
-        obs, _ = env.reset(seed=seed + ep)
-        total, done = 0.0, False
-        while not done:
-            states.append(obs)
-            obs, r, terminated, truncated, _ = env.step(act(obs))
-            total += float(r)
-            done = terminated or truncated
-        returns.append(total)
-    return float(np.mean(returns)), states
-
-
 def source_set_profile(family, target: dict, ids: list[str], zoo: Zoo, episodes: int, seed: int) -> dict:
-    bank = SourceBank([zoo.load(i).actor for i in ids])
+    actors = [zoo.load(i).actor for i in ids]
+    bank = SourceBank(actors)
     rng = np.random.default_rng(seed)
-    env = family.make(target["params"], target.get("physics", "correct"))
+    params, physics = target["params"], target.get("physics", "correct")
+    states: list[np.ndarray] = []
 
     def vote(obs):  # argmax of the mean one-hot action, a tie broken at random
+        states.append(obs)
         counts = bank(np.asarray(obs, np.float32)[None])[0].sum(0)
         best = np.flatnonzero(counts == counts.max())
         return int(best[0] if len(best) == 1 else rng.choice(best))
 
-    vote_return, states = rollouts(env, vote, episodes, seed)
+    vote_return = float(np.mean(episode_returns(family, params, vote, episodes, seed, physics)))
     counts = bank(np.asarray(states, np.float32)).sum(1)  # (states, D) votes
-    unanimous = float(np.mean(counts.max(1) == len(ids)))
-    single = []
-    for k in range(len(ids)):
-        single.append(rollouts(env, lambda o, k=k: int(bank(np.asarray(o, np.float32)[None])[0, k].argmax()),
-                               episodes, seed)[0])
-    env.close()
-    return {"vote_return": vote_return, "unanimous": unanimous, "best_source": max(single),
-            "mean_source": float(np.mean(single))}
+    single = [float(np.mean(episode_returns(family, params, source_policy(a), episodes, seed, physics)))
+              for a in actors]
+    return {"vote_return": vote_return, "unanimous": float(np.mean(counts.max(1) == len(ids))),
+            "best_source": max(single), "mean_source": float(np.mean(single))}
+
+
+def final_return(run_dir: Path, episodes: int, seed: int) -> float:
+    from multipolar_cli.deploy.target import load_target
+
+    target = load_target(run_dir)
+    return float(np.mean(episode_returns(target.family, target.params, target.act, episodes, seed, target.physics)))
+
+
+def rho(x: list[float], y: list[float]) -> str:
+    if len(set(x)) < 2 or len(x) < 3:  # e.g. one source (RPL) is always unanimous
+        return "—"
+    r, p = stats.spearmanr(x, y)
+    return f"{r:+.2f} ({p:.3f})"
+
+
+def split(gains: list[float], votes: list[float]) -> str:
+    g, v = np.asarray(gains), np.asarray(votes)
+    lo, hi = g[v < np.median(v)], g[v >= np.median(v)]
+    fmt = lambda a: f"{a.mean():+.1f} (n={len(a)})" if len(a) else "—"  # noqa: E731
+    return f"{fmt(lo)} | {fmt(hi)}"
 
 
 def main() -> None:
@@ -72,54 +91,87 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--zoo", type=Path, default=None, help="where the sources are (default: the shipped zoo)")
-    ap.add_argument("--json", type=Path, default=None, help="also write every cell to this file")
+    ap.add_argument("--final", action="store_true", help="also the deterministic return after training "
+                    "(run folders with their weights only)")
+    ap.add_argument("--json", type=Path, default=None, help="also write every run's row to this file")
     args = ap.parse_args()
     runs = load_runs(args.runs)
     zoo = Zoo(args.zoo or shipped_zoo())
-    mlp = {(r.target, r.seed): score_at(r, args.at) for r in runs if r.method == "mlp"}
-    configs = {p.parent.name: p for p in args.runs.rglob("config.json") if ".partial" not in p.parent.name}
+    folders = {}
+    for p in args.runs.rglob("config.json"):
+        if ".partial" not in p.parent.name:
+            folders[json.loads(p.read_text())["name"]] = p.parent
+    cell = lambda r: (r.env, r.physics, r.design, r.target, r.seed)  # noqa: E731
+    mlp = {cell(r): r for r in runs if r.method == "mlp"}
+    finals: dict[str, float] = {}
+
+    def final(r) -> float:
+        if r.name not in finals:
+            d = folders[r.name]
+            finals[r.name] = final_return(d, args.episodes, args.seed) if (d / "policy.safetensors").is_file() \
+                else math.nan
+        return finals[r.name]
+
     profiles: dict[tuple, dict] = {}
-    cells = []
+    rows, skipped = [], defaultdict(int)
     for r in sorted(runs, key=lambda r: r.name):
-        if r.method == "mlp" or (r.target, r.seed) not in mlp:
+        if r.method == "mlp":
             continue
-        cfg = json.loads(configs[r.name].read_text())
+        base = mlp.get(cell(r))
+        gain = score_at(r, args.at) - score_at(base, args.at) if base is not None else math.nan
+        if base is None or not math.isfinite(gain):
+            skipped["no mlp run on its target and seed" if base is None else f"no score at {args.at:,}"] += 1
+            continue
+        cfg = json.loads((folders[r.name] / "config.json").read_text())
         ids = [s["id"] for s in cfg["sources"]]
-        key = (r.target, tuple(sorted(ids)))
+        for s in cfg["sources"]:
+            if zoo.load(s["id"]).meta.content_hash != s["content_hash"]:
+                raise SystemExit(f"{r.name}: source {s['id']} in {zoo.root} is not the one the run was trained with")
+        key = (r.env, r.physics, r.target, tuple(sorted(ids)))
         if key not in profiles:
             profiles[key] = source_set_profile(get_family(r.env), cfg["target"], ids, zoo, args.episodes, args.seed)
-        cells.append({"run": r.name, "method": r.method, "target": r.target, "seed": r.seed, "sources": ids,
-                      "gain": score_at(r, args.at) - mlp[(r.target, r.seed)], **profiles[key]})
-    print(f"gain over mlp at {args.at:,} steps against the sources' profile on the target "
-          f"({args.episodes} episodes each); Spearman rho (p)")
-    print("| method | cells | rho vote return | rho unanimous | rho best source | gain, vote below median | "
-          "gain, vote above median |")
-    print("|---|---|---|---|---|---|---|")
-    for method in sorted({c["method"] for c in cells}):
-        cs = [c for c in cells if c["method"] == method]
-        g = np.array([c["gain"] for c in cs])
-        cols = []
-        for key in ("vote_return", "unanimous", "best_source"):
-            x = [c[key] for c in cs]
-            if len(set(x)) < 2:  # e.g. one source (RPL) is always unanimous
-                cols.append("—")
-                continue
-            rho, p = stats.spearmanr(x, g)
-            cols.append(f"{rho:+.2f} ({p:.3f})")
-        v = np.array([c["vote_return"] for c in cs])
-        lo, hi = g[v <= np.median(v)], g[v > np.median(v)]
-        print(f"| {method} | {len(cs)} | {' | '.join(cols)} | {lo.mean():+.1f} (n={len(lo)}) | "
-              f"{hi.mean():+.1f} (n={len(hi)}) |")
-    for label, sets in (("source sets", [v for k, v in profiles.items() if len(k[1]) > 1]),
-                        ("single sources (RPL)", [v for k, v in profiles.items() if len(k[1]) == 1])):
-        if sets:
-            votes = [s["vote_return"] for s in sets]
-            print(f"{len(sets)} (target, {label}): vote return median {np.median(votes):.0f} "
-                  f"(range {min(votes):.0f}-{max(votes):.0f}), best single source median "
-                  f"{np.median([s['best_source'] for s in sets]):.0f}, sources unanimous on "
-                  f"{np.mean([s['unanimous'] for s in sets]):.0%} of the vote's states")
-    if args.json:
-        args.json.write_text(json.dumps(cells, indent=1))
+        row = {"run": r.name, "env": r.env, "physics": r.physics, "method": r.method, "target": r.target,
+               "seed": r.seed, "sources": ids, "gain": gain, **profiles[key]}
+        if args.final:
+            row["final_gain"] = final(r) - final(base)
+        rows.append(row)
+    for why, n in skipped.items():
+        print(f"skipped {n} run(s): {why}")
+    for env, physics in sorted({(r["env"], r["physics"]) for r in rows}):
+        print(f"\n{env} ({physics} physics): gain over mlp at {args.at:,} steps, averaged over seeds per "
+              f"(target, source set), against the sources on the target ({args.episodes} episodes each); "
+              f"Spearman rho (p)")
+        cols = "| method | source sets | rho vote return | rho best source | gain, vote below median | " \
+               "gain, vote at or above median |"
+        print(cols + (" final gap, vote below | final gap, at or above |" if args.final else ""))
+        print("|---" * (cols.count("|") - 1 + 2 * args.final) + "|")
+        for method in sorted({r["method"] for r in rows if (r["env"], r["physics"]) == (env, physics)}):
+            sets = defaultdict(list)
+            for r in rows:
+                if (r["env"], r["physics"], r["method"]) == (env, physics, method):
+                    sets[(r["target"], tuple(sorted(r["sources"])))].append(r)
+            per = [(np.mean([r["gain"] for r in rs]), rs[0]) for rs in sets.values()]
+            gains, votes = [g for g, _ in per], [p["vote_return"] for _, p in per]
+            line = (f"| {method} | {len(per)} | {rho(votes, gains)} | {rho([p['best_source'] for _, p in per], gains)} | "
+                    f"{split(gains, votes)} |")
+            if args.final:
+                fin = [([r["final_gain"] for r in rs if math.isfinite(r["final_gain"])], rs[0]["vote_return"])
+                       for rs in sets.values()]
+                fin = [(float(np.mean(g)), v) for g, v in fin if g]  # sets whose runs kept their weights
+                line += f" {split([g for g, _ in fin], [v for _, v in fin])} |" if fin else " — | — |"
+            print(line)
+        for label, n_sources in (("source sets", lambda n: n > 1), ("single sources (RPL)", lambda n: n == 1)):
+            sets = [v for k, v in profiles.items() if k[:2] == (env, physics) and n_sources(len(k[3]))]
+            if sets:
+                votes = [p["vote_return"] for p in sets]
+                print(f"{len(sets)} (target, {label}): vote return median {np.median(votes):.0f} "
+                      f"(range {min(votes):.0f}-{max(votes):.0f}), best single source median "
+                      f"{np.median([p['best_source'] for p in sets]):.0f}, sources unanimous on "
+                      f"{np.mean([p['unanimous'] for p in sets]):.0%} of the vote's states")
+    if args.json:  # written whole, then renamed into place
+        tmp = args.json.with_name(f".{args.json.name}.partial")
+        tmp.write_text(json.dumps(rows, indent=1))
+        tmp.replace(args.json)
 
 
 if __name__ == "__main__":
