@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import json
 import os
@@ -13,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import onnx
+from gymnasium import spaces
 import pytest
 
 from multipolar_cli import __version__
@@ -23,7 +23,8 @@ from multipolar_cli.envs.instances import Instance, read
 from multipolar_cli.errors import UserError
 from multipolar_cli.training import jobs as training
 from multipolar_cli.training.config import resolve
-from multipolar_cli.zoo.sources import SourceActor
+from multipolar_cli.zoo.controllers import Controller
+from multipolar_cli.zoo.sources import SourceActor, SourceBank
 from multipolar_cli.zoo.store import Zoo, save_source
 from tests.conftest import run_cli
 from tests.test_sources_zoo import meta_for, random_actor, trained
@@ -175,19 +176,20 @@ def test_export_of_a_run_whose_source_changed_is_refused(runs, zoo, tmp_path):
     assert export(run, out, zoo=zoo).is_file()  # the zoo it was trained with
 
 
-class BalanceRule:
-    """A source written as Python code (not MLP data): nothing a graph can hold."""
+def push_towards_the_lean(obs: np.ndarray) -> np.ndarray:
+    return (obs[:, 2] > 0).astype(np.int64)
 
-    def __call__(self, obs):
-        return np.eye(2, dtype=np.float32)[(obs[:, 2] > 0).astype(int)]
+
+# a source written as Python code (not MLP data): nothing a graph can hold
+BALANCE_RULE = Controller("balance-rule", family="cartpole", act=push_towards_the_lean, observation_shape=(4,),
+                          action_space=spaces.Discrete(2))
 
 
 def test_a_source_that_is_code_is_refused(runs, tmp_path):
     target = load_target(runs("cartpole-multipolar"))
-    bank = copy.copy(target.bank)
-    bank.sources = [bank.sources[0], BalanceRule(), *bank.sources[2:]]
+    bank = SourceBank([target.bank.sources[0], BALANCE_RULE, *target.bank.sources[2:]])
     out = tmp_path / "policy.onnx"
-    with pytest.raises(UserError, match=r"^source linear is a Python controller \(BalanceRule\), not MLP data"):
+    with pytest.raises(UserError, match=r"^source linear is a Python controller \(Controller\), not MLP data"):
         export_target(dataclasses.replace(target, bank=bank), out)
     assert not out.exists()
 
