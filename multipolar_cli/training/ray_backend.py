@@ -29,11 +29,10 @@ from pathlib import Path
 from typing import Any
 
 from rich.console import Console
-from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 
 from multipolar_cli import __version__
 from multipolar_cli.errors import UserError
-from multipolar_cli.training.runner import Outcome, _announce
+from multipolar_cli.training.runner import Outcome, RunsView, _announce
 
 MAX_RETRIES = 2  # re-runs of a task whose worker process died (a crash is not retried forever)
 INSTALL_HINT = 'pip install "multipolar[ray]"'
@@ -204,81 +203,6 @@ def _lost(ray: Any, e: Exception, retries: int) -> str:
     return f"its worker died {retries + 1} time(s), retries exhausted ({type(e).__name__}: {first[:200]})"
 
 
-class _View:
-    """The sweep on the driver: one overall row (runs done / running / failed, env steps per second
-    summed over the cluster, ETA) and a bar per running run, on a terminal; otherwise one line per
-    finished or restarted run."""
-
-    def __init__(self, console: Console, jobs: Sequence[Any], todo: list[int]):
-        self.console, self.jobs = console, jobs
-        self.live = console.is_terminal
-        self.total = {i: jobs[i].total_steps for i in todo}
-        self.steps: dict[int, int] = {}
-        self.pids: dict[int, int] = {}
-        self.ended: set[int] = set()
-        self.done = self.failed = 0
-        self.n = len(todo)
-        self.bars: dict[int, TaskID] = {}
-        self.progress: Progress | None = None
-        if self.live:
-            # the numbers first, in the description: on a narrow terminal rich cuts the columns on the right
-            self.progress = Progress(TextColumn("{task.description}"), BarColumn(bar_width=20),
-                                     TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=console,
-                                     transient=False)
-            self.sweep = self.progress.add_task(self._summary(None), total=max(1, sum(self.total.values())),
-                                                info="")
-            self.progress.start()
-
-    def _summary(self, speed: float | None) -> str:
-        text = f"runs {self.done}/{self.n} done, {len(self.pids)} running, {self.failed} failed"
-        if not speed:
-            return text
-        left = max(0, sum(self.total.values()) - sum(self.steps.values())) / speed
-        return f"{text} | {speed:,.0f} steps/s | ETA {int(left // 3600)}:{int(left % 3600 // 60):02d}:{int(left % 60):02d}"
-
-    def report(self, index: int, pid: int, steps: int, mean_return: float | None) -> None:
-        if index not in self.total or index in self.ended:  # a last report that raced the result
-            return
-        old = self.pids.get(index)
-        if old is not None and old != pid:
-            self.console.print(f"[yellow]restarted[/yellow] {self.jobs[index].label}: its worker (pid {old}) died",
-                               highlight=False)
-        self.pids[index] = pid
-        self.steps[index] = min(steps, self.total[index])
-        if self.progress is not None:
-            if index not in self.bars:
-                self.bars[index] = self.progress.add_task(self.jobs[index].label, total=self.total[index], info="")
-            ret = "-" if mean_return is None else f"{mean_return:,.1f}"
-            self.progress.update(self.bars[index], completed=self.steps[index],
-                                 info=f"{self.steps[index]:,}/{self.total[index]:,} steps, return {ret}")
-
-    def finished(self, index: int, outcome: Outcome) -> None:
-        self.ended.add(index)
-        if outcome.ok:
-            self.done += 1
-            self.steps[index] = self.total[index]
-        else:
-            self.failed += 1
-            self.steps.pop(index, None)
-            self.total.pop(index)
-        self.pids.pop(index, None)
-        if self.progress is not None and index in self.bars:
-            self.progress.remove_task(self.bars.pop(index))
-        _announce(self.console, outcome)
-
-    def refresh(self) -> None:
-        if self.progress is None:
-            return
-        # rich's estimate over its recent samples of the summed steps: env steps/s over the cluster
-        self.progress.update(self.sweep, completed=sum(self.steps.values()), total=max(1, sum(self.total.values())))
-        self.progress.update(self.sweep, description=self._summary(self.progress.tasks[0].speed))
-
-    def close(self) -> None:
-        if self.progress is not None:
-            self.refresh()
-            self.progress.stop()
-
-
 def run_jobs(jobs: Sequence[Any], workers: int | None = None, threads: int = 1, console: Console | None = None,
              address: str | None = None, cpus_per_run: float | None = None,
              max_retries: int = MAX_RETRIES) -> list[Outcome]:
@@ -323,7 +247,7 @@ def run_jobs(jobs: Sequence[Any], workers: int | None = None, threads: int = 1, 
         console.print(f"ray: {len(todo)} run(s) to train on {cluster} CPU(s), {cpus:g} per run, "
                       f"up to {at_once} at once", highlight=False)
         payloads, errors = _resolve_payloads(ray, jobs, todo)
-        view = _View(console, jobs, todo)
+        view = RunsView(console, jobs, todo)
         for i, reason in errors.items():
             outcomes[i] = Outcome(jobs[i].label, False, error=reason)
             view.finished(i, outcomes[i])

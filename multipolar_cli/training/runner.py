@@ -1,4 +1,4 @@
-"""Run training jobs one by one or in parallel worker processes, with a rich progress bar each."""
+"""Run training jobs one by one or in parallel worker processes, with a progress view of the running ones."""
 
 from __future__ import annotations
 
@@ -16,8 +16,7 @@ from typing import Any
 
 from rich.console import Console
 from rich.markup import escape
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, ProgressColumn, Task, TextColumn, TimeElapsedColumn
-from rich.text import Text
+from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 
 from multipolar_cli.errors import UserError
 
@@ -28,23 +27,6 @@ class Outcome:
     ok: bool
     result: dict[str, Any] | None = None
     error: str | None = None
-
-
-class _Rate(ProgressColumn):
-    def render(self, task: Task) -> Text:
-        speed = task.finished_speed or task.speed
-        return Text(f"{speed:,.0f} steps/s" if speed else "- steps/s", style="cyan")
-
-
-class _Return(ProgressColumn):
-    def render(self, task: Task) -> Text:
-        r = task.fields.get("mean_return")
-        return Text("return -" if r is None else f"return {r:,.1f}", style="green")
-
-
-def _progress(console: Console) -> Progress:
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), _Rate(), _Return(),
-                    TimeElapsedColumn(), console=console, transient=False)
 
 
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
@@ -104,7 +86,7 @@ def _worker_run(index: int, job: Any) -> dict[str, Any]:
     from multipolar_cli.training.jobs import execute
 
     def report(steps: int, mean_return: float | None) -> None:
-        _QUEUE.put((index, steps, mean_return))
+        _QUEUE.put((index, os.getpid(), steps, mean_return))
 
     _RUNNING = True
     try:
@@ -126,6 +108,87 @@ def _announce(console: Console, o: Outcome) -> None:
         r = o.result.get("final_return")
         console.print(f"[green]done[/green] {label}: final return {'n/a' if r is None else f'{r:.1f}'}",
                       highlight=False)
+
+
+class RunsView:
+    """What a batch of runs shows, for both backends: on a terminal one overall row (runs done /
+    running / failed, env steps per second summed over the workers, ETA) and a bar per running run
+    only, so that a sweep of hundreds of runs costs the driver a few rows of rendering; otherwise one
+    line per finished or restarted run. Thread-safe (the local pool reports from a drain thread)."""
+
+    def __init__(self, console: Console, jobs: Sequence[Any], todo: list[int]):
+        self.console, self.jobs = console, jobs
+        self.live = console.is_terminal
+        self.total = {i: jobs[i].total_steps for i in todo}
+        self.steps: dict[int, int] = {}
+        self.pids: dict[int, int] = {}
+        self.ended: set[int] = set()
+        self.done = self.failed = 0
+        self.n = len(todo)
+        self.bars: dict[int, TaskID] = {}
+        self.progress: Progress | None = None
+        self._lock = threading.RLock()
+        if self.live:
+            # the numbers first, in the description: on a narrow terminal rich cuts the columns on the right
+            self.progress = Progress(TextColumn("{task.description}"), BarColumn(bar_width=20),
+                                     TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=console,
+                                     transient=False)
+            self.sweep = self.progress.add_task(self._summary(None), total=max(1, sum(self.total.values())),
+                                                info="")
+            self.progress.start()
+
+    def _summary(self, speed: float | None) -> str:
+        text = f"runs {self.done}/{self.n} done, {len(self.pids)} running, {self.failed} failed"
+        if not speed:
+            return text
+        left = max(0, sum(self.total.values()) - sum(self.steps.values())) / speed
+        return f"{text} | {speed:,.0f} steps/s | ETA {int(left // 3600)}:{int(left % 3600 // 60):02d}:{int(left % 60):02d}"
+
+    def report(self, index: int, pid: int, steps: int, mean_return: float | None) -> None:
+        with self._lock:
+            if index not in self.total or index in self.ended:  # a last report that raced the result
+                return
+            old = self.pids.get(index)
+            if old is not None and old != pid:
+                self.console.print(f"[yellow]restarted[/yellow] {self.jobs[index].label}: its worker (pid {old}) died",
+                                   highlight=False)
+            self.pids[index] = pid
+            self.steps[index] = min(steps, self.total[index])
+            if self.progress is not None:
+                if index not in self.bars:
+                    self.bars[index] = self.progress.add_task(self.jobs[index].label, total=self.total[index], info="")
+                ret = "-" if mean_return is None else f"{mean_return:,.1f}"
+                self.progress.update(self.bars[index], completed=self.steps[index],
+                                     info=f"{self.steps[index]:,}/{self.total[index]:,} steps, return {ret}")
+
+    def finished(self, index: int, outcome: Outcome) -> None:
+        with self._lock:
+            self.ended.add(index)
+            if outcome.ok:
+                self.done += 1
+                self.steps[index] = self.total[index]
+            else:
+                self.failed += 1
+                self.steps.pop(index, None)
+                self.total.pop(index)
+            self.pids.pop(index, None)
+            if self.progress is not None and index in self.bars:
+                self.progress.remove_task(self.bars.pop(index))
+            _announce(self.console, outcome)
+
+    def refresh(self) -> None:
+        with self._lock:
+            if self.progress is None:
+                return
+            # rich's estimate over its recent samples of the summed steps: env steps/s over the cluster
+            self.progress.update(self.sweep, completed=sum(self.steps.values()), total=max(1, sum(self.total.values())))
+            self.progress.update(self.sweep, description=self._summary(self.progress.tasks[0].speed))
+
+    def close(self) -> None:
+        with self._lock:
+            if self.progress is not None:
+                self.refresh()
+                self.progress.stop()
 
 
 def _interrupt(pool: ProcessPoolExecutor, grace: float = 30.0) -> None:
@@ -160,16 +223,18 @@ def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: C
     if workers < 1:
         raise UserError(f"-j must be at least 1, got {workers}")
     outcomes: list[Outcome | None] = [None] * len(jobs)
-    with _progress(console) as progress:
-        tasks = [progress.add_task(j.label, total=j.total_steps, mean_return=None) for j in jobs]
-
-        def update(i: int, steps: int, mean_return: float | None) -> None:
-            progress.update(tasks[i], completed=min(steps, jobs[i].total_steps), mean_return=mean_return)
-
+    view = RunsView(console, jobs, list(range(len(jobs))))
+    try:
         if workers == 1 or len(jobs) == 1:
             from multipolar_cli.training.jobs import execute
 
             set_threads(threads)
+            pid = os.getpid()
+
+            def update(i: int, steps: int, mean_return: float | None) -> None:
+                view.report(i, pid, steps, mean_return)
+                view.refresh()
+
             for i, job in enumerate(jobs):
                 try:
                     outcomes[i] = Outcome(job.label, True, execute(job, lambda s, r, i=i: update(i, s, r)))
@@ -178,7 +243,7 @@ def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: C
                 except Exception as e:  # noqa: BLE001 - one failing run must not stop a sweep
                     outcomes[i] = Outcome(job.label, False, error=f"{type(e).__name__}: {e}")
                     console.print(traceback.format_exc(), style="dim")
-                _announce(console, outcomes[i])
+                view.finished(i, outcomes[i])
         else:
             for var in THREAD_VARS:  # children read these when their BLAS loads, before our initializer
                 os.environ[var] = str(threads)
@@ -189,9 +254,10 @@ def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: C
             def drain() -> None:
                 while not stop.is_set():
                     try:
-                        update(*q.get(timeout=0.2))
+                        view.report(*q.get(timeout=0.2))
                     except queue.Empty:
-                        continue
+                        pass
+                    view.refresh()
 
             drainer = threading.Thread(target=drain, daemon=True)
             drainer.start()
@@ -207,7 +273,7 @@ def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: C
                         outcomes[i] = Outcome(jobs[i].label, False, error=str(e))
                     except Exception as e:  # noqa: BLE001
                         outcomes[i] = Outcome(jobs[i].label, False, error=f"{type(e).__name__}: {e}")
-                    _announce(console, outcomes[i])
+                    view.finished(i, outcomes[i])
                 pool.shutdown()
             except BaseException:
                 # Ctrl-C reached the whole process group, or SIGTERM / SIGINT only this process: the
@@ -221,7 +287,9 @@ def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: C
                 drainer.join()
                 while True:  # last reports that raced the end
                     try:
-                        update(*q.get_nowait())
+                        view.report(*q.get_nowait())
                     except queue.Empty:
                         break
+    finally:
+        view.close()
     return [o for o in outcomes if o is not None]
