@@ -326,3 +326,31 @@ def test_every_shipped_zoo_entry_passes_the_full_check():
         instances = read(shipped_zoo() / "instances" / f"{family}.json")
         for e in entries:
             assert instances.get(e.meta.instance.id).params == pytest.approx(e.meta.instance.params)
+
+
+@pytest.mark.parametrize("output", ["argmax", "clip"])
+def test_large_tanh_layers_match_each_source_and_barely_the_batch(rng, output):
+    """From SIGMOID_TANH_SIZE hidden values per layer, tanh goes through torch's sigmoid: each source
+    still acts as alone, and as in a small batch (one-hot: the same action; continuous: to 1e-6)."""
+    from multipolar_cli.zoo import sources
+
+    k, hidden = 64, (64, 64)
+    for norm in (False, True):
+        actors = [random_actor(rng, output=output, hidden=hidden, norm=norm) for _ in range(k)]
+        for a in actors:  # weights of the zoo's scale, so the hidden units are not all saturated
+            a.weights[:] = [w / np.sqrt(w.shape[1]) for w in a.weights]
+        bank = SourceBank(actors)
+        obs = rng.normal(size=(9, 4)) * 2
+        assert len(obs) * k * hidden[0] >= sources.SIGMOID_TANH_SIZE > k * hidden[0]
+        a = bank(obs)
+        for i, actor in enumerate(actors):
+            ref = numpy_reference(actor, obs)
+            if output == "argmax":
+                assert (a[:, i] == ref).mean() > 0.99  # only near-ties may flip
+            else:
+                np.testing.assert_allclose(a[:, i], ref, atol=1e-6)
+        single = np.concatenate([bank(obs[j:j + 1]) for j in range(len(obs))])  # np.tanh, one row at a time
+        if output == "argmax":
+            assert (single == a).mean() > 0.99
+        else:
+            np.testing.assert_allclose(single, a, atol=1e-6)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 OUTPUTS = ("argmax", "clip", "tanh")
+SIGMOID_TANH_SIZE = 16384  # hidden values per layer and call from which tanh goes through torch's sigmoid
 
 
 @dataclass
@@ -134,10 +135,22 @@ class _StackedMLP:
             self.high = np.stack([s.action_high for s in sources]).astype(np.float32)[:, None, :]
 
     def _activate(self, h: np.ndarray) -> np.ndarray:
-        """In place when contiguous; a strided (G, N, H) view is read once into a fresh contiguous
-        array (element-wise, so the same numbers) rather than copied and then activated."""
-        out = h if h.flags.c_contiguous else np.empty(h.shape, np.float32)
-        return np.maximum(h, 0, out=out) if self.relu else np.tanh(h, out=out)
+        """In place (on a strided view too: both libraries walk it in memory order).
+
+        Large arrays take tanh(x) = 2 sigmoid(2x) - 1: torch's sigmoid costs a third of NumPy's tanh
+        per element, but ~5 us more per call. The two agree to ~3e-7; a continuous source's action
+        already varies that much with the batch size (BLAS), a one-hot action only at ties."""
+        if self.relu:
+            return np.maximum(h, 0, out=h)
+        if h.size < SIGMOID_TANH_SIZE:
+            return np.tanh(h, out=h)
+        import torch
+
+        h *= 2
+        torch.sigmoid_(torch.from_numpy(h))  # the same memory
+        h *= 2
+        h -= 1
+        return h
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         """(N, obs_dim) raw observations -> (N, G, D) actions."""
