@@ -95,3 +95,26 @@ def test_shapes(k, rng):
     head = make_head(k, 3, 8)
     x = latent(rng.normal(size=(5, 8)), rng.normal(size=(5, k, 3)))
     assert head(x).shape == (5, 3)
+
+
+@pytest.mark.parametrize("opts", [{}, {"pre_tanh": True}, {"state_aux": False}, {"adaptive_agg": False}])
+def test_acting_form_without_grad_follows_theta_agg_through_training(rng, opts):
+    """Without grad (rollouts, evaluation) Eq. 2 runs as one matmul with a cached matrix: it must give
+    the training form's numbers, and see every optimiser step on theta_agg (in place, foreach Adam)."""
+    k, d, n = 5, 3, 32
+    head = make_head(k, d, 6, **opts)
+    x = latent(rng.normal(size=(n, 6)), rng.uniform(-0.9, 0.9, size=(n, k, d)))
+    opt = th.optim.Adam(head.parameters(), lr=0.05, foreach=True)
+    for _ in range(3):
+        with th.no_grad():
+            acting = head(x)
+        np.testing.assert_allclose(acting.numpy(), head(x).detach().numpy(), atol=1e-6)
+        loss = (head(x) - 1.0).pow(2).sum()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with th.no_grad():
+        after = head(x)
+    if opts.get("adaptive_agg", True):
+        assert not th.allclose(head.agg_matrix().diagonal(), th.ones(d) / k)  # rebuilt after the steps
+    np.testing.assert_allclose(after.numpy(), head(x).detach().numpy(), atol=1e-6)

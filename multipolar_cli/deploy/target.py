@@ -58,10 +58,9 @@ class Target:
             self._sac = isinstance(self.policy, SACPolicy)
             branches = self.policy.actor.latent_pi if self._sac else self.policy.mlp_extractor.policy_net
             self._aux_net = branches.nets[0] if self._head.state_aux else None
-            self._agg, self._agg_version = None, None
             if self._sac:  # the env's action bounds, to rescale A_t into SAC's [-1, 1] as MultipolarActor does
-                self._low = self.policy.actor.action_low.numpy()
-                self._high = self.policy.actor.action_high.numpy()
+                self._scale = self.policy.actor.source_scale.numpy()
+                self._offset = self.policy.actor.source_offset.numpy()
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Deterministic action(s) for raw observation(s) of shape (obs_dim,) or (N, obs_dim)."""
@@ -83,8 +82,8 @@ class Target:
         last layer, the ops of a plain MLP's actor), because at batch 1 each torch op costs more than
         all of Eq. 2. Equal to `deterministic_action` up to float32 rounding (the order of the sum)."""
         if self._sac:
-            a = 2.0 * (a - self._low) / (self._high - self._low) - 1.0
-        f_agg = a.reshape(len(a), -1) @ self._agg_matrix()  # Eq. 2
+            a = a * self._scale + self._offset
+        f_agg = a.reshape(len(a), -1) @ self._head.agg_matrix().numpy()  # Eq. 2
         if self._sac:  # pre-squash space, as heads.to_pre_tanh
             f_agg = np.arctanh(np.clip(f_agg, -PRE_TANH_LIMIT, PRE_TANH_LIMIT))
         with th.no_grad():
@@ -95,17 +94,6 @@ class Target:
             return self.policy.unscale_action(np.tanh(f))
         space = self.policy.action_space
         return f.argmax(axis=1) if isinstance(space, spaces.Discrete) else np.clip(f, space.low, space.high)
-
-    def _agg_matrix(self) -> np.ndarray:
-        """Eq. 2 as one matmul, F_agg = vec(A_t) @ M with M = [diag(theta_1); ...; diag(theta_K)] / K
-        (K*D, D): one NumPy call instead of three. Rebuilt whenever theta_agg changed in place."""
-        theta = self._head.theta_agg
-        if self._agg_version != theta._version:
-            k, d = theta.shape
-            t = theta.detach().numpy() / k
-            self._agg = np.ascontiguousarray((t[:, :, None] * np.eye(d, dtype=np.float32)).reshape(k * d, d))
-            self._agg_version = theta._version
-        return self._agg
 
 
 def deterministic_action(policy: BasePolicy, obs: np.ndarray | dict[str, np.ndarray]) -> np.ndarray:

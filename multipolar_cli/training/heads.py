@@ -86,11 +86,30 @@ class MultipolarHead(TransferHead):
     def aggregate(self, a: th.Tensor) -> th.Tensor:
         return (self.theta_agg * a).mean(dim=1)  # Eq. 2
 
+    def agg_matrix(self) -> th.Tensor:
+        """Eq. 2 as a matrix, F_agg = vec(A_t) @ M with M = [diag(theta_1); ...; diag(theta_K)] / K, of
+        shape (K*D, D); detached, and rebuilt only when theta_agg has changed (in place or replaced)."""
+        theta = self.theta_agg
+        key = (theta.data_ptr(), theta._version)
+        if getattr(self, "_agg_key", None) != key:
+            k, d = theta.shape
+            with th.no_grad():
+                self._agg = ((theta / k)[:, :, None] * th.eye(d, dtype=theta.dtype)).reshape(k * d, d)
+            self._agg_key = key
+        return self._agg
+
     def residual(self, hs: tuple[th.Tensor, ...]) -> th.Tensor:
         return self.aux(hs[0]) if self.state_aux else self.aux_bias  # (broadcast over the batch)
 
     def forward(self, latent: Latent) -> th.Tensor:
         hs, a = latent
+        if not th.is_grad_enabled():
+            # acting (rollouts, evaluation, SAC's targets): Eq. 2 as one matmul with the cached M, at
+            # half the cost of the form below; equal to it up to float32 rounding (the order of the sum)
+            if not self.pre_tanh:
+                return th.addmm(self.residual(hs), a.flatten(1), self.agg_matrix())  # Eqs. 2-3 in one op
+            return th.atanh((a.flatten(1) @ self.agg_matrix()).clamp_(-PRE_TANH_LIMIT, PRE_TANH_LIMIT)) \
+                + self.residual(hs)
         f_agg = self.aggregate(a)
         if self.pre_tanh:
             f_agg = to_pre_tanh(f_agg)
