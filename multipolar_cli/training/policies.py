@@ -211,10 +211,15 @@ class MultipolarActor(Actor):
         self.action_dist = unchecked(self.action_dist)
         self.register_buffer("action_low", th.as_tensor(action_space.low, dtype=th.float32))
         self.register_buffer("action_high", th.as_tensor(action_space.high, dtype=th.float32))
+        # 2 (a - low) / (high - low) - 1 as a * scale + offset: one op per forward, not five (and exact
+        # for bounds of [-1, 1]); derived from the bounds, so not saved with the weights
+        scale = 2.0 / (self.action_high - self.action_low)
+        self.register_buffer("source_scale", scale, persistent=False)
+        self.register_buffer("source_offset", -1.0 - self.action_low * scale, persistent=False)
 
     def get_action_dist_params(self, obs):
         s, a = self.features_extractor(preprocess_sources_obs(obs))
-        a = 2.0 * (a - self.action_low) / (self.action_high - self.action_low) - 1.0  # to SAC's [-1, 1]
+        a = th.addcmul(self.source_offset, a, self.source_scale)  # to SAC's [-1, 1]
         hs = self.latent_pi(s)
         mean = self.mu((hs, a))
         log_std = th.clamp(self.log_std(hs[0] if hs else s), LOG_STD_MIN, LOG_STD_MAX)
