@@ -170,6 +170,24 @@ def test_budgets_beyond_a_run_are_not_scored_and_mixed_configs_are_flagged(tmp_p
     assert mixed_groups(runs) == ["cartpole mlp"]
 
 
+def test_runs_of_another_numerics_generation_are_flagged_and_old_digests_kept(tmp_path):
+    import hashlib
+    import json
+
+    from multipolar_cli.report.stats import mixed_groups
+    from multipolar_cli.training.jobs import NUMERICS, config_digest
+
+    hp = {"timesteps": 50_000}
+    old = {"hyperparameters": hp, "target": {"instances_file": "i.json"}}
+    blob = json.dumps({"hyperparameters": hp, "instances": "i.json"}, sort_keys=True)  # the digest before numerics
+    assert config_digest(old) == hashlib.sha256(blob.encode()).hexdigest()[:12]
+    assert config_digest({**old, "numerics": NUMERICS}) != config_digest(old)
+    rows = [(t, 0, 1.0, 10) for t in range(10_000, 50_001, 10_000)]
+    write_run(tmp_path, "old", rows, method="mlp", k=0, seed=1, hyperparameters=hp)
+    write_run(tmp_path, "new", rows, method="mlp", k=0, seed=2, hyperparameters=hp, numerics=NUMERICS)
+    assert mixed_groups(load_runs(tmp_path)) == ["cartpole mlp"]
+
+
 def test_cis_side_by_side_match_one_at_a_time(rng):
     from multipolar_cli.report.stats import bootstrap_cis
 

@@ -57,7 +57,8 @@ def _load(runs: Path, targets: str | None = None) -> list[Run]:
         if not loaded:
             raise UserError(f"--targets: no finished run in {runs} is on target {targets}")
     for group in mixed_groups(loaded):  # of the runs that are reported
-        _warn(f"{group} pools runs with different hyperparameters, budgets or instance files")
+        _warn(f"{group} pools runs with different hyperparameters, budgets, instance files or numerics "
+              f"(runs of multipolar versions whose numbers differ)")
     return loaded
 
 

@@ -260,7 +260,7 @@ def paired(runs: Iterable[Run], baseline: str, at: Sequence[int] | None = None, 
 
 
 def mixed_groups(runs: Iterable[Run]) -> list[str]:
-    """Groups whose runs differ in hyperparameters, budget or instances file."""
+    """Groups whose runs differ in hyperparameters, budget, instances file or numerics generation."""
     configs: dict[Group, set[str]] = {}
     for r in runs:
         configs.setdefault(group_key(r), set()).add(r.config or "?")

@@ -386,7 +386,7 @@ def train_into(job: TransferJob, work: Path, report: ProgressFn) -> dict[str, An
         "target": {"id": inst.id, "params": inst.params, "key": inst.key(family.name),
                    "instances_file": job.meta.get("instances_file"), "physics": inst.physics},
         "sources": job.source_records or [{"id": i, "content_hash": h} for i, h in zip(job.sources, job.source_hashes)],
-        "zoo": job.zoo, "hyperparameters": job.config, "versions": _versions(),
+        "zoo": job.zoo, "hyperparameters": job.config, "versions": _versions(), "numerics": NUMERICS,
     }
     if job.meta.get("design"):
         config["design"] = job.meta["design"]
@@ -466,11 +466,19 @@ def install_run(work: Path, final_dir: Path, overwrite: bool = False) -> bool:
 RUN_KEYS = ("name", "env", "method", "k", "seed")
 
 
+# The generation of the numbers this code computes for a run: bumped whenever a change alters a run's
+# results bit for bit (2: the acting form of Eq. 2, SAC's one-op rescaling, sigmoid-form tanh in
+# large source banks). Runs of different generations are not one experiment; `report` says so.
+NUMERICS = 2
+
+
 def config_digest(config: dict) -> str:
-    """Identity of what a group of runs should share: hyperparameters (budget included) and instances."""
-    blob = json.dumps({"hyperparameters": config.get("hyperparameters"),
-                       "instances": config.get("target", {}).get("instances_file")}, sort_keys=True)
-    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+    """Identity of what a group of runs should share: hyperparameters (budget included), instances,
+    and the numerics generation (absent before 2, so older runs keep their digests)."""
+    body = {"hyperparameters": config.get("hyperparameters"), "instances": config.get("target", {}).get("instances_file")}
+    if config.get("numerics", 1) != 1:
+        body["numerics"] = config["numerics"]
+    return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()[:12]
 
 
 def write_episodes(run_dir: Path, episodes: EpisodeLog, config: dict, trained_steps: int) -> None:
