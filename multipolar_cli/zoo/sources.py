@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 OUTPUTS = ("argmax", "clip", "tanh")
-SIGMOID_TANH_SIZE = 16384  # hidden values per layer and call from which tanh goes through torch's sigmoid
+SIGMOID_TANH_SIZE = 8192  # hidden values per layer and call from which tanh goes through torch's sigmoid
 
 
 @dataclass
@@ -87,11 +87,11 @@ class SourceActor:
 
 def normalize_obs(obs: np.ndarray, mean: np.ndarray, std: np.ndarray, clip: float | np.ndarray) -> np.ndarray:
     """SB3 VecNormalize's arithmetic (float64, divided by std = sqrt(var + eps), clipped), as float32.
-    In place on the one fresh array `obs - mean`: this runs on every env step (the source bank)."""
+    In place on the one fresh array `obs - mean`, clipped straight into float32 (the clip is done in
+    float64, then rounded: the same numbers): this runs on every env step (the source bank)."""
     z = obs - mean
     z /= std
-    np.clip(z, -clip, clip, out=z)
-    return z.astype(np.float32)
+    return np.clip(z, -clip, clip, out=np.empty(z.shape, np.float32))
 
 
 class _StackedMLP:
