@@ -240,3 +240,29 @@ def test_nan_weights_mid_rollout_stop_the_run_as_diverged(rng, case):
     with pytest.raises(UserError, match="^diverged after [0-9,]+ steps: NaN or infinite weights in "):
         _learn(model, 3000, lambda steps, ret: None, extra=[PoisonAt(24)])
     assert model.num_timesteps < 2100  # stopped at the next check, not at the end of the budget
+
+
+@pytest.mark.parametrize("algo", ["ppo", "sac"])
+def test_obs_to_tensor_gives_sb3s_tensors_and_checks(rng, algo):
+    """Our lean obs_to_tensor for {"obs", "sources"}: SB3's generic one's tensors, copies, vectorised
+    flag and shape errors."""
+    from stable_baselines3.common.policies import BasePolicy
+
+    if algo == "ppo":
+        bank = SourceBank([random_actor(rng, norm=False) for _ in range(3)])
+        policy = PPO(MultipolarPolicy, cartpole_env(bank), n_steps=8, batch_size=8, seed=0).policy
+    else:
+        bank = SourceBank([random_actor(rng, obs_dim=3, d=1, output="tanh", norm=False) for _ in range(3)])
+        policy = _sac_pendulum(bank).policy
+    n_obs = policy.observation_space["obs"].shape[0]
+    for batch in ((5,), ()):
+        obs = rng.normal(size=(*batch, n_obs)).astype(np.float32)
+        o = {"obs": obs, "sources": bank(obs.reshape(-1, n_obs)).reshape(*batch, 3, -1)}
+        ours, ours_vec = policy.obs_to_tensor(o)
+        theirs, their_vec = BasePolicy.obs_to_tensor(policy, o)
+        assert ours_vec == their_vec == bool(batch)
+        for key in o:
+            assert th.equal(ours[key], theirs[key]) and ours[key].dtype == theirs[key].dtype
+            assert not np.shares_memory(ours[key].numpy(), o[key])  # a copy, as SB3's
+    with pytest.raises(ValueError, match="Unexpected observation shape"):
+        policy.obs_to_tensor({"obs": np.zeros((2, n_obs + 1), np.float32), "sources": o["sources"]})

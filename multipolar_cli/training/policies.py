@@ -21,9 +21,10 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.distributions import CategoricalDistribution, DiagGaussianDistribution, Distribution
-from stable_baselines3.common.policies import ActorCriticPolicy, ContinuousCritic
+from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy, ContinuousCritic
 from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, create_mlp
+from stable_baselines3.common.utils import is_vectorized_box_observation
 from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN, Actor, SACPolicy
 from torch import nn
 from torch.distributions import Distribution as TorchDistribution
@@ -58,6 +59,21 @@ def preprocess_sources_obs(obs: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
     """SB3's `preprocess_obs` for {"obs": s_t, "sources": A_t}, both flat float boxes (SourceActions),
     where it is `.float()` per key: without its per-key dispatch, a share of each forward at batch 8."""
     return {"obs": obs["obs"].float(), "sources": obs["sources"].float()}
+
+
+def sources_obs_to_tensor(policy, observation) -> tuple[Any, bool]:
+    """SB3's `obs_to_tensor` for {"obs": s_t, "sources": A_t}, both non-image boxes: the same copies,
+    shape checks and tensors, without its generic dict path (a deepcopy of the dict, per-key
+    dispatch), which costs SAC a share of every env step's `predict`."""
+    if not (isinstance(observation, dict) and observation.keys() == {"obs", "sources"}):
+        return BasePolicy.obs_to_tensor(policy, observation)
+    space = policy.observation_space
+    out, vectorized = {}, False
+    for key in ("obs", "sources"):
+        x = np.array(observation[key])
+        vectorized = is_vectorized_box_observation(x, space[key]) or vectorized  # (raises on a wrong shape)
+        out[key] = th.as_tensor(x.reshape((-1, *space[key].shape)), device=policy.device)
+    return out, vectorized
 
 
 def unchecked(dist: Distribution) -> Distribution:
@@ -171,6 +187,9 @@ class MultipolarPolicy(ActorCriticPolicy):
         self.action_dist = unchecked(self.action_dist)
         self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
 
+    def obs_to_tensor(self, observation):
+        return sources_obs_to_tensor(self, observation)
+
     def extract_features(self, obs: dict[str, th.Tensor], features_extractor: BaseFeaturesExtractor | None = None):
         if not self.share_features_extractor:
             return super().extract_features(obs, features_extractor)
@@ -244,6 +263,9 @@ class MultipolarSACPolicy(SACPolicy):
         self.method = method
         kwargs.setdefault("features_extractor_class", SourceObsExtractor)
         super().__init__(observation_space, action_space, lr_schedule, **kwargs)
+
+    def obs_to_tensor(self, observation):
+        return sources_obs_to_tensor(self, observation)
 
     def make_actor(self, features_extractor: BaseFeaturesExtractor | None = None) -> MultipolarActor:
         actor_kwargs = self._update_features_extractor(self.actor_kwargs, features_extractor)
