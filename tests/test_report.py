@@ -183,9 +183,9 @@ def test_runs_of_another_numerics_generation_are_flagged_and_old_digests_kept(tm
     assert config_digest(old) == hashlib.sha256(blob.encode()).hexdigest()[:12]
     assert config_digest({**old, "numerics": NUMERICS}) != config_digest(old)
     rows = [(t, 0, 1.0, 10) for t in range(10_000, 50_001, 10_000)]
-    write_run(tmp_path, "old", rows, method="mlp", k=0, seed=1, hyperparameters=hp)
-    write_run(tmp_path, "new", rows, method="mlp", k=0, seed=2, hyperparameters=hp, numerics=NUMERICS)
-    assert mixed_groups(load_runs(tmp_path)) == ["cartpole mlp"]
+    write_run(tmp_path, "old", rows, seed=1, hyperparameters=hp)
+    write_run(tmp_path, "new", rows, seed=2, hyperparameters=hp, numerics=NUMERICS)
+    assert mixed_groups(load_runs(tmp_path)) == ["cartpole multipolar (K=4)"]
 
 
 def test_cis_side_by_side_match_one_at_a_time(rng):

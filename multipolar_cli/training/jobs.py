@@ -386,7 +386,8 @@ def train_into(job: TransferJob, work: Path, report: ProgressFn) -> dict[str, An
         "target": {"id": inst.id, "params": inst.params, "key": inst.key(family.name),
                    "instances_file": job.meta.get("instances_file"), "physics": inst.physics},
         "sources": job.source_records or [{"id": i, "content_hash": h} for i, h in zip(job.sources, job.source_hashes)],
-        "zoo": job.zoo, "hyperparameters": job.config, "versions": _versions(), "numerics": NUMERICS,
+        "zoo": job.zoo, "hyperparameters": job.config, "versions": _versions(),
+        "numerics": 1 if job.method == "mlp" else NUMERICS,
     }
     if job.meta.get("design"):
         config["design"] = job.meta["design"]
@@ -466,9 +467,10 @@ def install_run(work: Path, final_dir: Path, overwrite: bool = False) -> bool:
 RUN_KEYS = ("name", "env", "method", "k", "seed")
 
 
-# The generation of the numbers this code computes for a run: bumped whenever a change alters a run's
-# results bit for bit (2: the acting form of Eq. 2, SAC's one-op rescaling, sigmoid-form tanh in
-# large source banks). Runs of different generations are not one experiment; `report` says so.
+# The generation of the numbers this code computes for a transfer run: bumped whenever a change alters
+# a run's results bit for bit (2: the acting form of Eq. 2, SAC's one-op rescaling, sigmoid-form tanh
+# in large source banks). Runs of different generations are not one experiment; `report` says so.
+# Plain `mlp` runs touch none of it and stay generation 1.
 NUMERICS = 2
 
 
