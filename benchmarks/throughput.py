@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/throughput.py --quick --envs cartpole   # a first look (~1 min)
     .venv/bin/python benchmarks/throughput.py --quick                   # all four envs, K = 4 (~20 min)
-    .venv/bin/python benchmarks/throughput.py                           # K = 1, 4, 16, 64, 60 pairs (hours)
+    .venv/bin/python benchmarks/throughput.py                           # K = 1, 4, 16, 64, PAIRS (hours)
     .venv/bin/python benchmarks/throughput.py --envs cartpole --k 4,16,64 --json out.json
 
 Measurement. For each env and K, a plain model and a MULTIPOLAR model are built in this process
@@ -12,7 +12,7 @@ of env steps with their gradient steps (SAC), continuing the same run (`learn(..
 reset_num_timesteps=False)`), so both stay at the same point of training. A chunk's cost is the
 CPU time of this process (`time.process_time`, one torch and BLAS thread) inside the training loop
 (`collect_rollouts` + `train`): time spent waiting for a CPU on a loaded host is not counted, which
-wall time would. Chunks are short (CartPole: one 256-step rollout and its update) and pairs many (60):
+wall time would. Chunks are short (CartPole: one 256-step rollout and its update) and pairs many (120):
 a loaded host's noise is then paired out and averaged down rather than resolved by long chunks. The ratio of a pair is
 plain CPU time / MULTIPOLAR CPU time for the same env steps (a throughput ratio); the table gives
 the median over pairs with a 95 % bootstrap CI (scipy, percentile, pairs resampled).
@@ -54,11 +54,14 @@ from multipolar_cli.training.runner import set_threads
 from multipolar_cli.zoo.sources import SourceActor, SourceBank, normalize_obs
 
 ENVS = ("cartpole", "acrobot", "hopper", "lunarlander")
-# env steps per timed chunk: one rollout + update (PPO; rounded up to whole rollouts), or a few hundred SAC
-# steps. Short chunks, many pairs: each pair's two chunks run close in time, so the pair ratio sees the same
-# host load and the CI on the median narrows with the number of pairs (CartPole: 60 pairs, +-0.8 %).
+# env steps per timed chunk: one rollout + update (PPO; rounded up to whole rollouts), or 50 SAC steps with
+# their gradient steps. Short chunks, many pairs: each pair's two chunks run close in time, so the pair ratio
+# sees the same host speed, and the CI on the median narrows with the number of pairs. This host's speed
+# drifts over seconds: LunarLander with 250-step chunks (2.5 s) and 40 pairs gave +-3 points, with 50-step
+# chunks and 150 pairs +-1.5; CartPole with 120 pairs +-1. Hopper's rollout is 16,384 steps (~15 s).
 CHUNK = {"cartpole": 256, "acrobot": 4096, "hopper": 16384, "ant": 2048, "pendulum-swingup": 16384,
-         "lunarlander": 250}
+         "lunarlander": 50}
+PAIRS = {"cartpole": 120, "acrobot": 60, "hopper": 20, "lunarlander": 150}  # default pairs per row (else 60)
 # throughput ratio lines (issue 15); K = 1 has none of its own
 GOALS = {4: 0.95, 16: 0.93, 64: 0.9}
 ACT_GOAL = 0.8  # batch-1 acting for K <= 16
@@ -198,7 +201,7 @@ def training_pairs(env: str, k: int, pairs: int, chunk: int | None, log) -> dict
             "plain_steps_per_cpu_s": chunk / float(np.median(t_ref)),
             "steps_per_cpu_s": chunk / float(np.median(t_other)),
             "ratio": med, "ci_low": lo, "ci_high": hi, "goal": GOALS.get(k) if k > 0 else None,
-            "ratios": [round(r, 4) for r in ratios]}
+            "pairs": pairs, "ratios": [round(r, 4) for r in ratios]}
 
 
 def make_target(env: str, k: int) -> tuple[Target, int]:
@@ -272,7 +275,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--envs", default=",".join(ENVS))
     ap.add_argument("--k", default="1,4,16,64")
-    ap.add_argument("--pairs", type=int, default=None, help="interleaved pairs per row (default 60, quick 20)")
+    ap.add_argument("--pairs", type=int, default=None, help="interleaved pairs per row (default per env, "
+                    "PAIRS; quick 20)")
     ap.add_argument("--chunk", type=int, default=None, help="env steps per timed chunk (default per env)")
     ap.add_argument("--quick", action="store_true", help="a first look: K = 4 (unless --k), 20 pairs")
     ap.add_argument("--sb3-default", action="store_true", help="also SB3 as shipped against the reference")
@@ -283,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
     set_threads(1)  # torch and BLAS, as every `multipolar` run
     envs = args.envs.split(",")
     ks = [4] if args.quick and args.k == "1,4,16,64" else [int(x) for x in args.k.split(",")]
-    pairs = args.pairs or (20 if args.quick else 60)
+    pairs_for = lambda env: args.pairs or (20 if args.quick else PAIRS.get(env, 60))  # noqa: E731
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
     load = lambda: float(open("/proc/loadavg").read().split()[0])  # noqa: E731
     results = {"host": {"cpus": os.cpu_count(), "started": time.strftime("%Y-%m-%d %H:%M"),
@@ -291,22 +295,23 @@ def main(argv: list[str] | None = None) -> int:
     for env in [] if args.no_training else envs:
         chunk = args.chunk
         for k in ([SB3_DEFAULT] if args.sb3_default else []) + ks:
-            results["training"].append(training_pairs(env, k, pairs, chunk, log))
+            results["training"].append(training_pairs(env, k, pairs_for(env), chunk, log))
     for env in [] if args.no_acting else [e for e in envs if e in ("cartpole", "hopper", "lunarlander")]:
         for batch in (1, 1024):
             for k in ks:
-                results["acting"].append(acting_pairs(env, k, batch, pairs, 0.05, log))
+                results["acting"].append(acting_pairs(env, k, batch, args.pairs or (20 if args.quick else 60),
+                                                      0.05, log))
     results["host"]["load_end"] = load()
 
     print(f"\ntraining throughput: env steps per CPU second; ratio = plain CPU time / MULTIPOLAR CPU time for the "
-          f"same steps,\nmedian over {pairs} interleaved pairs with its 95 % bootstrap CI "
+          f"same steps,\nmedian over the interleaved pairs with its 95 % bootstrap CI "
           f"(load average {results['host']['load_start']:.1f} -> {results['host']['load_end']:.1f}, "
           f"{os.cpu_count()} CPUs)")
-    print(f"{'env':<13}{'algo':<5}{'method':<12}{'K':>3}{'chunk':>7}{'plain/s':>9}{'this/s':>9}{'ratio':>7}"
-          f"{'95% CI':>15}{'goal':>6}  verdict")
+    print(f"{'env':<13}{'algo':<5}{'method':<12}{'K':>3}{'chunk':>7}{'pairs':>6}{'plain/s':>9}{'this/s':>9}"
+          f"{'ratio':>7}{'95% CI':>15}{'goal':>6}  verdict")
     for r in results["training"]:
         goal = f"{r['goal']:.2f}" if r["goal"] else ""
-        print(f"{r['env']:<13}{r['algorithm']:<5}{r['method']:<12}{r['K']:>3}{r['chunk']:>7}"
+        print(f"{r['env']:<13}{r['algorithm']:<5}{r['method']:<12}{r['K']:>3}{r['chunk']:>7}{r['pairs']:>6}"
               f"{r['plain_steps_per_cpu_s']:>9,.0f}{r['steps_per_cpu_s']:>9,.0f}{r['ratio']:>7.3f}"
               f"{r['ci_low']:>8.3f}-{r['ci_high']:.3f}{goal:>6}  {verdict(r)}")
     if results["acting"]:
