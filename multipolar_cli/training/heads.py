@@ -88,7 +88,9 @@ class MultipolarHead(TransferHead):
 
     def agg_matrix(self) -> th.Tensor:
         """Eq. 2 as a matrix, F_agg = vec(A_t) @ M with M = [diag(theta_1); ...; diag(theta_K)] / K, of
-        shape (K*D, D); detached, and rebuilt only when theta_agg has changed (in place or replaced)."""
+        shape (K*D, D); detached, and rebuilt only when theta_agg has changed, in place (an optimiser step,
+        `load_state_dict`) or replaced. A write through `theta_agg.data` is not seen (it skips torch's
+        version counter): write under `torch.no_grad()` instead."""
         theta = self.theta_agg
         key = (theta.data_ptr(), theta._version)
         if getattr(self, "_agg_key", None) != key:
