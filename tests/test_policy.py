@@ -142,6 +142,40 @@ def test_foreach_adam_trains_bitwise_like_sb3_default(rng, monkeypatch, family_n
     assert th.equal(ours, reference)
 
 
+@pytest.mark.parametrize("family_name,overrides", [
+    ("cartpole", {"n_envs": 2, "n_steps": 32, "batch_size": 16}),  # PPO
+    ("lunarlander", {"learning_starts": 32, "batch_size": 32}),  # SAC
+])
+def test_sources_buffers_train_bitwise_like_sb3s(rng, monkeypatch, family_name, overrides):
+    # the buffers that skip a copy per minibatch are a speed-up only: same seed, same weights
+    from stable_baselines3.common.buffers import DictReplayBuffer, DictRolloutBuffer
+
+    from multipolar_cli.envs import get_family
+    from multipolar_cli.training import jobs as training
+    from multipolar_cli.training.config import resolve
+
+    family = get_family(family_name)
+    cfg = resolve(family, overrides, 128)
+    params = {p.name: (p.low + p.high) / 2 for p in family.params}
+    output = "argmax" if family_name == "cartpole" else "clip"
+    bank = SourceBank([random_actor(rng, obs_dim=family.make(params).observation_space.shape[0], d=2, output=output)
+                       for _ in range(2)])
+
+    def trained():
+        model = training.build_model(cfg, training.make_venv(family, params, cfg, seed=0, bank=bank), 0, "multipolar")
+        model.learn(128)
+        buffer = model.rollout_buffer if cfg.algorithm == "ppo" else model.replay_buffer
+        return th.cat([p.detach().flatten() for p in model.policy.parameters()]), type(buffer)
+
+    ours, ours_cls = trained()
+    assert ours_cls in (training.SourcesRolloutBuffer, training.SourcesReplayBuffer)
+    monkeypatch.setattr(training, "SourcesRolloutBuffer", DictRolloutBuffer)
+    monkeypatch.setattr(training, "SourcesReplayBuffer", DictReplayBuffer)
+    reference, ref_cls = trained()
+    assert ref_cls in (DictRolloutBuffer, DictReplayBuffer)
+    assert th.equal(ours, reference)
+
+
 def test_ppo_budgets_round_up_to_whole_rollouts_and_the_progress_says_so():
     from multipolar_cli.training.jobs import steps_trained
 

@@ -29,6 +29,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 from torch import nn
 
 from multipolar_cli import __version__
+from multipolar_cli.training.buffers import SourcesReplayBuffer, SourcesRolloutBuffer
 from multipolar_cli.training.callbacks import (Diverged, EpisodeLog, FiniteWeights, Progress, ProgressFn, Snapshots,
                                                nonfinite_parameters)
 from multipolar_cli.training.config import ACTIVATIONS, TrainConfig, resolve
@@ -77,10 +78,14 @@ def build_model(cfg: TrainConfig, venv: VecEnv, seed: int, method: str = "mlp") 
                                      "optimizer_kwargs": optimizer_kwargs(cfg.algorithm)}
     algo, transfer_policy = (PPO, MultipolarPolicy) if cfg.algorithm == "ppo" else (SAC, MultipolarSACPolicy)
     policy: Any = "MlpPolicy"
+    buffers: dict[str, Any] = {}
     if method != "mlp":
         policy = transfer_policy
         policy_kwargs["method"] = method
-    model = algo(policy, venv, seed=seed, policy_kwargs=policy_kwargs, device="cpu", verbose=0, **cfg.sb3_kwargs())
+        buffers = {"rollout_buffer_class": SourcesRolloutBuffer} if algo is PPO else \
+            {"replay_buffer_class": SourcesReplayBuffer}
+    model = algo(policy, venv, seed=seed, policy_kwargs=policy_kwargs, device="cpu", verbose=0, **buffers,
+                 **cfg.sb3_kwargs())
     # SB3's default logger creates an empty $TMPDIR/SB3-<time> folder on every learn(); we log nothing
     model.set_logger(Logger(folder=None, output_formats=[]))
     return model
