@@ -257,15 +257,14 @@ def acting_pairs(env: str, k: int, batch: int, pairs: int, block_s: float, log) 
             "actions_per_cpu_s": n * batch / float(np.median(t_target)), "ratio": med, "ci_low": lo, "ci_high": hi,
             "sb3_predict_actions_per_cpu_s": n * batch / float(np.median(t_sb3)),
             "sb3_ratio": sb3_med, "sb3_ci_low": sb3_lo, "sb3_ci_high": sb3_hi,
-            "goal": ACT_GOAL if batch == 1 and k <= 16 else None, "goal_on": "sb3_ratio",
+            "goal": ACT_GOAL if batch == 1 and k <= 16 else None, "goal_ci": ("sb3_ci_low", "sb3_ci_high"),
             "ratios": [round(r, 4) for r in ratios]}
 
 
 def verdict(r: dict) -> str:
     if r["goal"] is None:
         return ""
-    on = r.get("goal_on", "ratio")
-    lo, hi = r[on.replace("ratio", "ci_low")], r[on.replace("ratio", "ci_high")]
+    lo, hi = (r[key] for key in r.get("goal_ci", ("ci_low", "ci_high")))
     if lo >= r["goal"]:
         return "met"
     return "missed" if hi < r["goal"] else "unclear"

@@ -107,15 +107,12 @@ def test_critic_does_not_see_source_actions(rng):
                             model.policy.get_distribution(flipped).distribution.logits)
 
 
-@pytest.mark.parametrize("family_name,overrides", [
-    ("cartpole", {"n_envs": 2, "n_steps": 32, "batch_size": 32}),  # PPO
-    ("lunarlander", {"learning_starts": 32, "batch_size": 32}),  # SAC
-])
-def test_foreach_adam_trains_bitwise_like_sb3_default(rng, monkeypatch, family_name, overrides):
-    # our optimizer setting is a speed-up only: same seed, same weights as with SB3's default Adam
+def small_transfer(rng, family_name, overrides):
+    """(cfg, train): a 128-step MULTIPOLAR run over 2 random sources; train() -> (model, weights),
+    the same seed each call, built by `build_model` as `jobs` looks it up at that moment."""
+    from multipolar_cli.envs import get_family
     from multipolar_cli.training import jobs as training
     from multipolar_cli.training.config import resolve
-    from multipolar_cli.envs import get_family
 
     family = get_family(family_name)
     cfg = resolve(family, overrides, 128)
@@ -124,13 +121,29 @@ def test_foreach_adam_trains_bitwise_like_sb3_default(rng, monkeypatch, family_n
     bank = SourceBank([random_actor(rng, obs_dim=family.make(params).observation_space.shape[0], d=2, output=output)
                        for _ in range(2)])
 
+    def train():
+        model = training.build_model(cfg, training.make_venv(family, params, cfg, seed=0, bank=bank), 0, "multipolar")
+        model.learn(128)
+        return model, th.cat([p.detach().flatten() for p in model.policy.parameters()])
+
+    return cfg, train
+
+
+@pytest.mark.parametrize("family_name,overrides", [
+    ("cartpole", {"n_envs": 2, "n_steps": 32, "batch_size": 32}),  # PPO
+    ("lunarlander", {"learning_starts": 32, "batch_size": 32}),  # SAC
+])
+def test_foreach_adam_trains_bitwise_like_sb3_default(rng, monkeypatch, family_name, overrides):
+    # our optimizer setting is a speed-up only: same seed, same weights as with SB3's default Adam
+    from multipolar_cli.training import jobs as training
+
+    cfg, train = small_transfer(rng, family_name, overrides)
+
     def trained() -> tuple[th.Tensor, list]:
-        model = training.build_model(cfg, training.make_venv(family, params, cfg, seed=0, bank=bank), 0,
-                                     "multipolar")
+        model, weights = train()
         optimizers = [model.policy.optimizer] if cfg.algorithm == "ppo" else [model.actor.optimizer,
                                                                              model.critic.optimizer]
-        model.learn(128)
-        return th.cat([p.detach().flatten() for p in model.policy.parameters()]), optimizers
+        return weights, optimizers
 
     ours, opts = trained()
     assert all(o.param_groups[0]["foreach"] for o in opts)
@@ -150,22 +163,13 @@ def test_sources_buffers_train_bitwise_like_sb3s(rng, monkeypatch, family_name, 
     # the buffers that skip a copy per minibatch are a speed-up only: same seed, same weights
     from stable_baselines3.common.buffers import DictReplayBuffer, DictRolloutBuffer
 
-    from multipolar_cli.envs import get_family
     from multipolar_cli.training import jobs as training
-    from multipolar_cli.training.config import resolve
 
-    family = get_family(family_name)
-    cfg = resolve(family, overrides, 128)
-    params = {p.name: (p.low + p.high) / 2 for p in family.params}
-    output = "argmax" if family_name == "cartpole" else "clip"
-    bank = SourceBank([random_actor(rng, obs_dim=family.make(params).observation_space.shape[0], d=2, output=output)
-                       for _ in range(2)])
+    cfg, train = small_transfer(rng, family_name, overrides)
 
     def trained():
-        model = training.build_model(cfg, training.make_venv(family, params, cfg, seed=0, bank=bank), 0, "multipolar")
-        model.learn(128)
-        buffer = model.rollout_buffer if cfg.algorithm == "ppo" else model.replay_buffer
-        return th.cat([p.detach().flatten() for p in model.policy.parameters()]), type(buffer)
+        model, weights = train()
+        return weights, type(model.rollout_buffer if cfg.algorithm == "ppo" else model.replay_buffer)
 
     ours, ours_cls = trained()
     assert ours_cls in (training.SourcesRolloutBuffer, training.SourcesReplayBuffer)

@@ -23,8 +23,11 @@ def to_pre_tanh(x: th.Tensor) -> th.Tensor:
     """An action in [-1, 1] as the pre-squash value whose tanh it is, within ±PRE_TANH_LIMIT.
 
     The clip passes gradients straight through, so theta_agg keeps learning where the aggregate
-    lies beyond the limit (or beyond the bounds, theta_agg being unconstrained).
+    lies beyond the limit (or beyond the bounds, theta_agg being unconstrained). Without grad there
+    is no gradient to pass: the plain clip, two ops fewer.
     """
+    if not th.is_grad_enabled():
+        return th.atanh(x.clamp(-PRE_TANH_LIMIT, PRE_TANH_LIMIT))
     clipped = x + (x.clamp(-PRE_TANH_LIMIT, PRE_TANH_LIMIT) - x).detach()
     return th.atanh(clipped)
 
@@ -110,8 +113,7 @@ class MultipolarHead(TransferHead):
             # half the cost of the form below; equal to it up to float32 rounding (the order of the sum)
             if not self.pre_tanh:
                 return th.addmm(self.residual(hs), a.flatten(1), self.agg_matrix())  # Eqs. 2-3 in one op
-            return th.atanh((a.flatten(1) @ self.agg_matrix()).clamp_(-PRE_TANH_LIMIT, PRE_TANH_LIMIT)) \
-                + self.residual(hs)
+            return to_pre_tanh(a.flatten(1) @ self.agg_matrix()) + self.residual(hs)
         f_agg = self.aggregate(a)
         if self.pre_tanh:
             f_agg = to_pre_tanh(f_agg)

@@ -187,8 +187,7 @@ class MultipolarPolicy(ActorCriticPolicy):
         self.action_dist = unchecked(self.action_dist)
         self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
 
-    def obs_to_tensor(self, observation):
-        return sources_obs_to_tensor(self, observation)
+    obs_to_tensor = sources_obs_to_tensor
 
     def extract_features(self, obs: dict[str, th.Tensor], features_extractor: BaseFeaturesExtractor | None = None):
         if not self.share_features_extractor:
@@ -264,8 +263,7 @@ class MultipolarSACPolicy(SACPolicy):
         kwargs.setdefault("features_extractor_class", SourceObsExtractor)
         super().__init__(observation_space, action_space, lr_schedule, **kwargs)
 
-    def obs_to_tensor(self, observation):
-        return sources_obs_to_tensor(self, observation)
+    obs_to_tensor = sources_obs_to_tensor
 
     def make_actor(self, features_extractor: BaseFeaturesExtractor | None = None) -> MultipolarActor:
         actor_kwargs = self._update_features_extractor(self.actor_kwargs, features_extractor)
