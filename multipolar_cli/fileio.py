@@ -73,7 +73,17 @@ STALE_TMP_SECONDS = 3600  # a temp file this old is no write in progress
 
 
 def owner_record() -> dict[str, Any]:
-    return {"pid": os.getpid(), "host": socket.gethostname(), "boot": _boot_id()}
+    return {"pid": os.getpid(), "host": socket.gethostname(), "boot": _boot_id(), "start": _start_time(os.getpid())}
+
+
+def _start_time(pid: int) -> int | None:
+    """When process `pid` started (clock ticks since boot): a pid reused by a later process has
+    another, so a dead owner is not mistaken for whatever runs under its number now."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    return int(stat[stat.rindex(")") + 2:].split()[19])  # field 22; the name before ")" may hold spaces
 
 
 def _boot_id() -> str | None:
@@ -101,7 +111,10 @@ def owner_gone(folder: Path) -> bool:
         return False  # made elsewhere or by an older version: only `multipolar clean` decides
     if owner.get("host") != socket.gethostname():
         return False
-    return owner.get("boot") != _boot_id() or not _alive(int(owner.get("pid", 0)))
+    pid = int(owner.get("pid", 0))
+    if owner.get("boot") != _boot_id() or not _alive(pid):
+        return True
+    return owner.get("start") is not None and _start_time(pid) not in (None, owner["start"])
 
 
 def leftovers(root: Path, failed_too: bool = True) -> list[Path]:
@@ -113,22 +126,44 @@ def leftovers(root: Path, failed_too: bool = True) -> list[Path]:
     now = time.time()
     for dirpath, dirnames, filenames in os.walk(root):
         for d in list(dirnames):
+            p = Path(dirpath) / d
+            if d.startswith(".") and d.endswith(".tmp"):  # a `.partial-*` folder still being set up
+                dirnames.remove(d)
+                if owner_gone(p) or _older_than(p, now, STALE_TMP_SECONDS):
+                    found.append(p)
+                continue
             if ".partial-" not in d:
                 continue
             dirnames.remove(d)  # nothing inside a partial folder is looked at on its own
-            p = Path(dirpath) / d
             status = _status(p)
             if "replaced" in d or owner_gone(p) or (failed_too and status == "failed"):
                 found.append(p)
         for f in filenames:
             p = Path(dirpath) / f
-            if f.startswith(".") and f.endswith(".tmp"):
-                try:
-                    if now - p.stat().st_mtime > STALE_TMP_SECONDS:
-                        found.append(p)
-                except OSError:
-                    pass
+            if f.startswith(".") and f.endswith(".tmp") and _older_than(p, now, STALE_TMP_SECONDS):
+                found.append(p)
     return sorted(found)
+
+
+def _older_than(p: Path, now: float, seconds: float) -> bool:
+    try:
+        return now - p.stat().st_mtime > seconds
+    except OSError:
+        return False
+
+
+def make_owned_dir(path: Path) -> Path:
+    """Create the folder `path` already holding owner.json: it is set up under a hidden temp name and
+    renamed into place, so a kill at any moment never leaves a `path` whose owner cannot be told."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    try:
+        atomic_write_json(staging / OWNER_FILE, owner_record())
+        os.rename(staging, path)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return path
 
 
 def _status(folder: Path) -> str | None:

@@ -93,8 +93,10 @@ def test_sigkill_at_random_moments(tiny_zoo, tmp_path, overwrite):
     assert kills >= 8
     run_cli(*plan, "-j", "2", check=True)  # the rerun completes the rest, keeping what finished
     assert len(finished(runs)) == 8 and counted(runs) == 8
-    # a later run removes what the killed processes left behind
-    assert not [d for d in runs.iterdir() if ".partial" in d.name]
+    # a later run removes what the killed processes left behind; a set-up folder killed before its
+    # owner record was written is the one thing left, to age out (`fileio.leftovers`)
+    assert not [d for d in runs.iterdir() if ".partial" in d.name and not d.name.startswith(".")]
+    assert not [d for d in runs.iterdir() if d.name.endswith(".tmp") and (d / "owner.json").exists()]
 
 
 def test_sigterm_cleans_up_like_ctrl_c(tiny_zoo, tmp_path):

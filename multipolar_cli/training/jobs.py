@@ -35,7 +35,7 @@ from multipolar_cli.training.callbacks import (Diverged, EpisodeLog, FiniteWeigh
 from multipolar_cli.training.config import ACTIVATIONS, TrainConfig, resolve
 from multipolar_cli.envs import DEFAULT_PHYSICS, EnvFamily, get_family
 from multipolar_cli.errors import UserError
-from multipolar_cli.fileio import OWNER_FILE, atomic_write, atomic_write_json, atomic_write_text, owner_record
+from multipolar_cli.fileio import OWNER_FILE, atomic_write, atomic_write_json, atomic_write_text, make_owned_dir
 from multipolar_cli.training.heads import theta_agg
 from multipolar_cli.envs.instances import Instance, same_dynamics
 from multipolar_cli.training.policies import MultipolarPolicy, MultipolarSACPolicy
@@ -369,9 +369,7 @@ def new_partial(runs: Path, name: str) -> Path:
 
 
 def _make_partial(work: Path) -> Path:
-    work.mkdir(parents=True)
-    atomic_write_json(work / OWNER_FILE, owner_record())
-    return work
+    return make_owned_dir(work)
 
 
 def train_into(job: TransferJob, work: Path, report: ProgressFn) -> dict[str, Any]:

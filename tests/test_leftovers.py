@@ -1,0 +1,87 @@
+"""What killed processes leave behind is told from work in progress: by owner (pid, its start time,
+host, boot) for run folders, by age for an ownerless temp file or folder; `clean` removes exactly that."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from multipolar_cli.fileio import OWNER_FILE, STALE_TMP_SECONDS, leftovers, make_owned_dir, owner_record
+from tests.conftest import run_cli
+
+
+def dead_pid() -> int:
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def owned(folder: Path, **changes) -> Path:
+    folder.mkdir(parents=True)
+    (folder / OWNER_FILE).write_text(json.dumps({**owner_record(), **changes}))
+    return folder
+
+
+def age(path: Path, seconds: float) -> None:
+    t = time.time() - seconds
+    os.utime(path, (t, t))
+
+
+def test_only_folders_of_ended_owners_and_stale_temp_files_are_leftovers(tmp_path):
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        live = owned(tmp_path / "a.partial-00000001")  # this process: still being written
+        dead = owned(tmp_path / "b.partial-00000002", pid=dead_pid())
+        # the owner's pid now belongs to another process (numbers wrap): its start time tells them apart
+        reused = owned(tmp_path / "c.partial-00000003", pid=sleeper.pid)
+        other_boot = owned(tmp_path / "d.partial-00000004", boot="another-boot")
+        other_host = owned(tmp_path / "e.partial-00000005", pid=dead_pid(), host="elsewhere")  # not ours to judge
+        ownerless = tmp_path / "f.partial-00000006"
+        ownerless.mkdir()  # no owner record (an older version made it): never removed on a guess
+        replaced = tmp_path / "g.partial-replaced-00000007"
+        replaced.mkdir()  # an old run renamed away to be replaced: never anyone's work in progress
+        failed = owned(tmp_path / "h.partial-00000008")
+        (failed / "status.json").write_text(json.dumps({"status": "failed"}))
+        # set-up folders of `make_owned_dir` (hidden, .tmp): by owner when they have one, else by age
+        setup_dead = owned(tmp_path / ".i.partial-00000009.abc.tmp", pid=dead_pid())
+        setup_young = tmp_path / ".j.partial-0000000a.abd.tmp"
+        setup_young.mkdir()
+        setup_old = tmp_path / ".k.partial-0000000b.abe.tmp"
+        setup_old.mkdir()
+        age(setup_old, STALE_TMP_SECONDS + 60)
+        tmp_young = tmp_path / ".x.json.123.tmp"
+        tmp_young.write_text("{")
+        tmp_old = tmp_path / ".y.json.456.tmp"
+        tmp_old.write_text("{")
+        age(tmp_old, STALE_TMP_SECONDS + 60)
+        # with the sleeper's real start time it is the sleeper's folder, alive
+        rec = {**owner_record(), "pid": sleeper.pid}
+        rec["start"] = int(Path(f"/proc/{sleeper.pid}/stat").read_text().rsplit(")", 1)[1].split()[19])
+        sleepers = owned(tmp_path / "l.partial-0000000c", **rec)
+
+        gone = {dead, reused, other_boot, replaced, setup_dead, setup_old, tmp_old}
+        assert set(leftovers(tmp_path, failed_too=False)) == gone
+        assert set(leftovers(tmp_path, failed_too=True)) == gone | {failed}
+        assert live.exists() and other_host.exists() and ownerless.exists() and sleepers.exists()
+
+        proc = run_cli("clean", str(tmp_path), "--keep-failed")
+        assert proc.returncode == 0, proc.stderr
+        assert f"removed {len(gone)} leftover(s)" in proc.stderr
+        assert not any(p.exists() for p in gone)
+        assert {p.name for p in tmp_path.iterdir()} == {p.name for p in (
+            live, other_host, ownerless, failed, setup_young, tmp_young, sleepers)}
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+
+
+def test_an_owned_folder_appears_with_its_owner_or_not_at_all(tmp_path):
+    folder = make_owned_dir(tmp_path / "runs" / "r.partial-0000000d")
+    assert [p.name for p in folder.iterdir()] == [OWNER_FILE]
+    assert json.loads((folder / OWNER_FILE).read_text())["pid"] == os.getpid()
+    assert [p.name for p in folder.parent.iterdir()] == [folder.name]  # no set-up folder left beside it
+    assert leftovers(folder.parent) == []
