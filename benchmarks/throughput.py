@@ -6,16 +6,27 @@
     .venv/bin/python benchmarks/throughput.py --envs cartpole --k 4,16,64 --json out.json
 
 Measurement. For each env and K, a plain model and a MULTIPOLAR model are built in this process
-and both warmed up; then they train in alternating chunks (A B B A A B ...: each pair's order
-flips, so drift within a pair cancels), each chunk a whole number of rollouts + updates (PPO) or
-of env steps with their gradient steps (SAC), continuing the same run (`learn(...,
-reset_num_timesteps=False)`), so both stay at the same point of training. A chunk's cost is the
-CPU time of this process (`time.process_time`, one torch and BLAS thread) inside the training loop
-(`collect_rollouts` + `train`): time spent waiting for a CPU on a loaded host is not counted, which
-wall time would. Chunks are short (CartPole: one 256-step rollout and its update) and pairs many (120):
-a loaded host's noise is then paired out and averaged down rather than resolved by long chunks. The ratio of a pair is
-plain CPU time / MULTIPOLAR CPU time for the same env steps (a throughput ratio); the table gives
-the median over pairs with a 95 % bootstrap CI (scipy, percentile, pairs resampled).
+and both warmed up. Each pair then trains both models for one chunk, continuing the same runs
+(`learn(..., reset_num_timesteps=False)`, so both stay at the same point of training; a chunk is a
+whole number of rollouts + updates for PPO, or env steps with their gradient steps for SAC), in
+lockstep (`Lockstep`): the two training loops run in two threads that hand a baton to each other
+every 8 env or optimizer steps (`LOCKSTEP`), so only one runs at a time and both see the host's
+speed of the same few tens of milliseconds; a pair is two such chunks, each model going first once.
+The process is pinned to one CPU. A chunk's cost is the CPU time of the model's own thread
+(`time.thread_time`, one torch and BLAS thread) inside the training loop (`collect_rollouts` +
+`train`), less the hand-overs: time spent waiting for a CPU is not counted, which wall time would.
+The ratio of a pair is plain CPU time / MULTIPOLAR CPU time for the same env steps (a throughput
+ratio); the table gives the median over pairs with a 95 % bootstrap CI (scipy, percentile, pairs
+resampled).
+
+Why lockstep: this host's speed changes by tens of percent within milliseconds, and its two vCPUs
+run at different speeds. Alternating whole chunks (`--lockstep 0`: A B B A ..., the order flipping
+per pair), CartPole K = 4 pair ratios spread from 0.61 to 1.75 on 2026-12-19; pinned and in
+lockstep, over ±2 points in the same hour. Turns that are too short share the caches too finely:
+each model then finds the other's data there, which adds about the same time to both and lifts the
+ratio towards 1 (CartPole K = 64: 0.871 handing over at every step, 0.854 every 8, 0.845 every 64,
+0.852 alternating whole chunks the day before). Pinning is done at start-up, before NumPy and torch
+start their threads (`pin_to_one_cpu`).
 
 The reference is plain SB3 PPO/SAC with SB3's own `MlpPolicy`, the env's preset hyperparameters
 and the optimizer setting every `multipolar` run uses (`training.jobs.build_model(method="mlp")`);
@@ -42,26 +53,43 @@ import json
 import math
 import os
 import sys
+import threading
 import time
 
-import numpy as np
 
-from multipolar_cli.deploy.target import Target
-from multipolar_cli.envs import get_family
-from multipolar_cli.training.config import resolve
-from multipolar_cli.training.jobs import build_model, make_venv
-from multipolar_cli.training.runner import set_threads
-from multipolar_cli.zoo.sources import SourceActor, SourceBank, normalize_obs
+def pin_to_one_cpu(argv: list[str]) -> None:
+    """Run on one CPU (`--cpu N`; default the last allowed; -1 leaves it to the scheduler): this host's
+    two vCPUs run at different speeds. Done before NumPy and torch load: pinned only after they have
+    started their threads, the two lockstep threads' times came out 25 % apart by who went first."""
+    cpu = argv[argv.index("--cpu") + 1] if "--cpu" in argv[:-1] else None
+    if cpu != "-1":
+        os.sched_setaffinity(0, {int(cpu) if cpu is not None else max(os.sched_getaffinity(0))})
+
+
+if __name__ == "__main__":
+    pin_to_one_cpu(sys.argv)
+
+import numpy as np  # noqa: E402
+
+from multipolar_cli.deploy.target import Target  # noqa: E402
+from multipolar_cli.envs import get_family  # noqa: E402
+from multipolar_cli.training.config import resolve  # noqa: E402
+from multipolar_cli.training.jobs import build_model, make_venv  # noqa: E402
+from multipolar_cli.training.runner import set_threads  # noqa: E402
+from multipolar_cli.zoo.sources import SourceActor, SourceBank, normalize_obs  # noqa: E402
 
 ENVS = ("cartpole", "acrobot", "hopper", "lunarlander")
-# env steps per timed chunk: one rollout + update (PPO; rounded up to whole rollouts), or 50 SAC steps with
-# their gradient steps. Short chunks, many pairs: each pair's two chunks run close in time, so the pair ratio
-# sees the same host speed, and the CI on the median narrows with the number of pairs. This host's speed
-# drifts over seconds: LunarLander with 250-step chunks (2.5 s) and 40 pairs gave +-3 points, with 50-step
-# chunks and 150 pairs +-1.5; CartPole with 120 pairs +-1. Hopper's rollout is 16,384 steps (~15 s).
+# env steps per timed chunk: one rollout + update (PPO; rounded up to whole rollouts), or SAC steps with their
+# gradient steps; a pair is two chunks per model in lockstep (`Lockstep`), each model going first once.
+# Lockstep pairs what the host's drift does to both models within milliseconds, so a few pairs resolve a
+# ratio: CartPole K = 4 pair ratios spread by about +-2 points, against +-40 alternating whole chunks.
 CHUNK = {"cartpole": 256, "acrobot": 4096, "hopper": 16384, "ant": 2048, "pendulum-swingup": 16384,
-         "lunarlander": 50}
-PAIRS = {"cartpole": 120, "acrobot": 60, "hopper": 20, "lunarlander": 150}  # default pairs per row (else 60)
+         "lunarlander": 100}
+# switch points per lockstep turn: handing over at every step (1) shares the caches so finely that it adds
+# the same cold-cache time to both models and lifts a ratio towards 1 (CartPole K = 64, 2026-12-19: 0.871
+# at 1, 0.854 at 8, 0.845 (+-1.7) at 64, 0.852 alternating whole chunks); 8 keeps the noise at +-0.5 points
+LOCKSTEP = 8
+PAIRS = {"cartpole": 40, "acrobot": 20, "hopper": 6, "lunarlander": 40}  # default pairs per row (else 20)
 # throughput ratio lines (issue 15); K = 1 has none of its own
 GOALS = {4: 0.95, 16: 0.93, 64: 0.9}
 ACT_GOAL = 0.8  # batch-1 acting for K <= 16
@@ -179,29 +207,140 @@ class LoopClock:
         return self.seconds - before
 
 
-def training_pairs(env: str, k: int, pairs: int, chunk: int | None, log) -> dict:
-    """Interleaved CPU-timed chunks of a plain model and a MULTIPOLAR (or SB3-default) one."""
+def optimizers(model) -> list:
+    """The torch optimizers a model steps: PPO's one, SAC's actor, critic and entropy coefficient."""
+    found = [getattr(model.policy, "optimizer", None), getattr(getattr(model, "actor", None), "optimizer", None),
+             getattr(getattr(model, "critic", None), "optimizer", None), getattr(model, "ent_coef_optimizer", None)]
+    return [o for o in found if o is not None]
+
+
+class Lockstep:
+    """Two models train at once in two threads that take turns every `every` switch points (each env
+    step, through SB3's callback, and each optimizer step), so both see the host's speed of the same
+    few milliseconds; alternating whole chunks sees it seconds apart, and this host's speed drifts by
+    tens of percent over seconds. Only one thread runs at a time (a baton), so neither model shares a
+    CPU with the other. A model's cost is the CPU time of its own thread (`time.thread_time`) inside
+    `collect_rollouts` + `train`, minus the CPU of the hand-overs themselves."""
+
+    def __init__(self, models, every: int):
+        from stable_baselines3.common.callbacks import BaseCallback
+
+        self.models, self.every = list(models), every
+        self.cond = threading.Condition()
+        self.turn: int | None = None
+        self.active: set[int] = set()
+        self.seconds = {id(m): 0.0 for m in models}
+        self.handover_cpu = {id(m): 0.0 for m in models}
+        self.points = {id(m): 0 for m in models}
+        lockstep = self
+
+        class Point(BaseCallback):
+            def __init__(self, model):
+                super().__init__()
+                self.key = id(model)
+
+            def _on_step(self) -> bool:
+                lockstep.point(self.key)
+                return True
+
+        self.callbacks = {id(m): Point(m) for m in models}
+        for m in models:
+            for name in ("collect_rollouts", "train"):
+                setattr(m, name, self._timed(id(m), getattr(m, name)))
+            for opt in optimizers(m):
+                opt.register_step_post_hook(lambda *_, key=id(m): self.point(key))
+
+    def _timed(self, key: int, fn):
+        def wrapper(*args, **kwargs):
+            t0, h0 = time.thread_time(), self.handover_cpu[key]
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.seconds[key] += time.thread_time() - t0 - (self.handover_cpu[key] - h0)
+
+        return wrapper
+
+    def point(self, key: int) -> None:
+        self.points[key] += 1
+        if self.points[key] % self.every == 0:
+            t0 = time.thread_time()
+            with self.cond:
+                self._pass_from(key)
+                self.cond.wait_for(lambda: self.turn == key or len(self.active) < 2)
+            self.handover_cpu[key] += time.thread_time() - t0
+
+    def _pass_from(self, key: int) -> None:
+        others = self.active - {key}
+        if others:
+            self.turn = others.pop()
+            self.cond.notify_all()
+
+    def run(self, first, chunk: int) -> dict[int, float]:
+        """Both models train `chunk` more env steps, `first` taking the first turn: CPU seconds each."""
+        gc.collect()
+        before = dict(self.seconds)
+        self.turn, self.active = id(first), {id(m) for m in self.models}
+        self.points = {id(m): 0 for m in self.models}  # each run starts on a whole turn
+        errors: list[BaseException] = []
+
+        def train(model):
+            key = id(model)
+            with self.cond:
+                self.cond.wait_for(lambda: self.turn == key)
+            try:
+                model.learn(chunk, reset_num_timesteps=False, callback=self.callbacks[key])
+            except BaseException as e:  # noqa: BLE001 - re-raised in the caller's thread
+                errors.append(e)
+            finally:
+                with self.cond:
+                    self._pass_from(key)
+                    self.active.discard(key)
+                    self.cond.notify_all()
+
+        threads = [threading.Thread(target=train, args=(m,)) for m in self.models]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        if errors:
+            raise errors[0]
+        return {k: self.seconds[k] - before[k] for k in self.seconds}
+
+
+def training_pairs(env: str, k: int, pairs: int, chunk: int | None, log, every: int = 0) -> dict:
+    """CPU-timed chunks of a plain model and a MULTIPOLAR (or SB3-default) one: in lockstep (`every` > 0:
+    `Lockstep`), or alternating whole chunks (A B B A ...)."""
     (ref, chunk, warm), (other, _, _) = make_model(env, 0, chunk), make_model(env, k, chunk)
     for m in (ref, other):
         m.learn(warm, reset_num_timesteps=False)
-    clocks = {id(m): LoopClock(m) for m in (ref, other)}
     t_ref, t_other = [], []
-    for i in range(pairs):
-        order = [(ref, t_ref), (other, t_other)]
-        for model, times in (order if i % 2 == 0 else order[::-1]):
-            times.append(clocks[id(model)].run(lambda: model.learn(chunk, reset_num_timesteps=False)))
-        log(f"{env} K={k} pair {i}: plain {chunk / t_ref[-1]:,.0f}, other {chunk / t_other[-1]:,.0f} steps/s (CPU), "
-            f"ratio {t_ref[-1] / t_other[-1]:.3f}")
+    if every > 0:
+        lock = Lockstep((ref, other), every)
+        for i in range(pairs):  # a pair: one chunk with each model going first (the first runs ~3 % slower)
+            a, b = lock.run(ref, chunk), lock.run(other, chunk)
+            t_ref.append(a[id(ref)] + b[id(ref)])
+            t_other.append(a[id(other)] + b[id(other)])
+            log(f"{env} K={k} pair {i}: plain {2 * chunk / t_ref[-1]:,.0f}, other {2 * chunk / t_other[-1]:,.0f} "
+                f"steps/s (CPU), ratio {t_ref[-1] / t_other[-1]:.3f}")
+    else:
+        clocks = {id(m): LoopClock(m) for m in (ref, other)}
+        for i in range(pairs):
+            order = [(ref, t_ref), (other, t_other)]
+            for model, times in (order if i % 2 == 0 else order[::-1]):
+                times.append(clocks[id(model)].run(lambda: model.learn(chunk, reset_num_timesteps=False)))
+            log(f"{env} K={k} pair {i}: plain {chunk / t_ref[-1]:,.0f}, other {chunk / t_other[-1]:,.0f} steps/s "
+                f"(CPU), ratio {t_ref[-1] / t_other[-1]:.3f}")
     for m in (ref, other):
         m.env.close()
     ratios = [a / b for a, b in zip(t_ref, t_other)]
     med, lo, hi = bootstrap_median(ratios)
+    steps = 2 * chunk if every > 0 else chunk  # env steps per model per pair
     return {"env": env, "algorithm": resolve(get_family(env)).algorithm,
             "method": "sb3-default" if k == SB3_DEFAULT else "multipolar", "K": max(k, 0), "chunk": chunk,
-            "plain_steps_per_cpu_s": chunk / float(np.median(t_ref)),
-            "steps_per_cpu_s": chunk / float(np.median(t_other)),
+            "plain_steps_per_cpu_s": steps / float(np.median(t_ref)),
+            "steps_per_cpu_s": steps / float(np.median(t_other)),
             "ratio": med, "ci_low": lo, "ci_high": hi, "goal": GOALS.get(k) if k > 0 else None,
-            "pairs": pairs, "ratios": [round(r, 4) for r in ratios]}
+            "pairs": pairs, "lockstep": every, "ratios": [round(r, 4) for r in ratios]}
 
 
 def make_target(env: str, k: int) -> tuple[Target, int]:
@@ -275,9 +414,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--envs", default=",".join(ENVS))
     ap.add_argument("--k", default="1,4,16,64")
     ap.add_argument("--pairs", type=int, default=None, help="interleaved pairs per row (default per env, "
-                    "PAIRS; quick 20)")
+                    "PAIRS; quick at most 10)")
     ap.add_argument("--chunk", type=int, default=None, help="env steps per timed chunk (default per env)")
-    ap.add_argument("--quick", action="store_true", help="a first look: K = 4 (unless --k), 20 pairs")
+    ap.add_argument("--lockstep", type=int, default=LOCKSTEP, metavar="N",
+                    help="train each pair's two models at once, taking turns every N env/optimizer steps "
+                    "(default LOCKSTEP); 0 alternates whole chunks instead")
+    ap.add_argument("--cpu", type=int, default=None, help="the one CPU to run on (default: the last allowed); "
+                    "-1 lets the scheduler move the threads (applied at start-up: `pin_to_one_cpu`)")
+    ap.add_argument("--quick", action="store_true", help="a first look: K = 4 (unless --k), at most 10 pairs")
     ap.add_argument("--sb3-default", action="store_true", help="also SB3 as shipped against the reference")
     ap.add_argument("--no-training", action="store_true")
     ap.add_argument("--no-acting", action="store_true")
@@ -286,7 +430,7 @@ def main(argv: list[str] | None = None) -> int:
     set_threads(1)  # torch and BLAS, as every `multipolar` run
     envs = args.envs.split(",")
     ks = [4] if args.quick and args.k == "1,4,16,64" else [int(x) for x in args.k.split(",")]
-    pairs_for = lambda env: args.pairs or (20 if args.quick else PAIRS.get(env, 60))  # noqa: E731
+    pairs_for = lambda env: args.pairs or min(10 if args.quick else 1 << 30, PAIRS.get(env, 20))  # noqa: E731
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
     load = lambda: float(open("/proc/loadavg").read().split()[0])  # noqa: E731
     results = {"host": {"cpus": os.cpu_count(), "started": time.strftime("%Y-%m-%d %H:%M"),
@@ -294,7 +438,7 @@ def main(argv: list[str] | None = None) -> int:
     for env in [] if args.no_training else envs:
         chunk = args.chunk
         for k in ([SB3_DEFAULT] if args.sb3_default else []) + ks:
-            results["training"].append(training_pairs(env, k, pairs_for(env), chunk, log))
+            results["training"].append(training_pairs(env, k, pairs_for(env), chunk, log, args.lockstep))
     for env in [] if args.no_acting else [e for e in envs if e in ("cartpole", "hopper", "lunarlander")]:
         for batch in (1, 1024):
             for k in ks:

@@ -1,0 +1,51 @@
+"""The throughput benchmark's lockstep: both models train the steps asked, taking turns as told."""
+
+from __future__ import annotations
+
+import importlib.util
+import itertools
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def throughput():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        spec = importlib.util.spec_from_file_location("throughput", ROOT / "benchmarks" / "throughput.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)  # not as __main__: nothing is pinned
+        yield module
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+
+
+@pytest.mark.parametrize("env", ["cartpole", "lunarlander"])
+def test_lockstep_trains_both_models_in_turns(throughput, env):
+    (plain, chunk, warm), (multipolar, _, _) = throughput.make_model(env, 0), throughput.make_model(env, 4)
+    chunk = chunk if env == "cartpole" else 20
+    for m in (plain, multipolar):
+        m.learn(warm, reset_num_timesteps=False)
+    every = 3
+    lock = throughput.Lockstep((plain, multipolar), every)
+    turns = []
+    point = lock.point
+    lock.point = lambda key: (turns.append(key), point(key))  # (the hooks look `point` up at each call)
+    for first, second in ((plain, multipolar), (multipolar, plain)):
+        start = {id(m): m.num_timesteps for m in (plain, multipolar)}
+        turns.clear()
+        cpu = lock.run(first, chunk)
+        for m in (plain, multipolar):
+            assert m.num_timesteps - start[id(m)] == chunk
+            assert cpu[id(m)] > 0
+        # the same switch points in both models (env steps, optimizer steps), taken in turns of `every`
+        assert turns.count(id(first)) == turns.count(id(second)) > 2 * every
+        assert turns[:every] == [id(first)] * every and turns[every:2 * every] == [id(second)] * every
+        runs = [len(list(g)) for _, g in itertools.groupby(turns)]
+        assert all(r == every for r in runs[:-2]), runs
+    # SAC steps every optimizer: actor, critic and the entropy coefficient's
+    assert len(throughput.optimizers(plain)) == (1 if env == "cartpole" else 3)
