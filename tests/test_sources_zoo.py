@@ -329,11 +329,13 @@ def test_every_shipped_zoo_entry_passes_the_full_check():
 
 
 @pytest.mark.parametrize("output", ["argmax", "clip"])
-def test_large_tanh_layers_match_each_source_and_barely_the_batch(rng, output):
-    """From SIGMOID_TANH_SIZE hidden values per layer, tanh goes through torch's sigmoid: each source
-    still acts as alone, and as in a small batch (one-hot: the same action; continuous: to 1e-6)."""
+def test_large_tanh_layers_match_each_source_and_barely_the_batch(rng, output, monkeypatch):
+    """From SIGMOID_TANH_SIZE hidden values per layer, tanh goes through torch's sigmoid (on a machine
+    whose NumPy tanh is scalar; here forced): each source still acts as alone, and as in a small batch
+    (one-hot: the same action; continuous: to 1e-6)."""
     from multipolar_cli.zoo import sources
 
+    monkeypatch.setattr(sources, "SIGMOID_TANH_SIZE", 8192)
     k, hidden = 64, (64, 64)
     for norm in (False, True):
         actors = [random_actor(rng, output=output, hidden=hidden, norm=norm) for _ in range(k)]

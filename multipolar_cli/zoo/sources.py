@@ -13,7 +13,26 @@ from dataclasses import dataclass
 import numpy as np
 
 OUTPUTS = ("argmax", "clip", "tanh")
-SIGMOID_TANH_SIZE = 8192  # hidden values per layer and call from which tanh goes through torch's sigmoid
+
+
+def numpy_has_simd_tanh() -> bool:
+    """Whether NumPy's float32 tanh is vectorised on this CPU (its dispatch targets: AVX-512 or AVX2 with
+    FMA3 on x86, NEON, VSX, VXE). Measured 2026-12-20 on an AVX-512 EPYC: 0.2 ns a value, 2.5x faster
+    than torch's sigmoid form; on an earlier host without it, 3.6 ns, three times the sigmoid form."""
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__ as cpu
+    except ImportError:  # NumPy 1.x, or a build without the table: keep the sigmoid form for large layers
+        try:
+            from numpy.core._multiarray_umath import __cpu_features__ as cpu
+        except ImportError:
+            return False
+    x86 = cpu.get("AVX512_SKX") or (cpu.get("AVX2") and cpu.get("FMA3"))
+    return bool(x86 or any(cpu.get(f) for f in ("NEON_VFPV4", "ASIMD", "VSX2", "VSX4", "VXE", "VXE2")))
+
+
+# hidden values per layer and call from which tanh goes through torch's sigmoid: only where NumPy's tanh
+# is scalar. One rule per machine, so a run stays bitwise reproducible there (the forms differ by ~3e-7).
+SIGMOID_TANH_SIZE = float("inf") if numpy_has_simd_tanh() else 8192
 
 
 @dataclass
@@ -137,9 +156,10 @@ class _StackedMLP:
     def _activate(self, h: np.ndarray) -> np.ndarray:
         """In place (on a strided view too: both libraries walk it in memory order).
 
-        Large arrays take tanh(x) = 2 sigmoid(2x) - 1: torch's sigmoid costs a third of NumPy's tanh
-        per element, but ~5 us more per call. The two agree to ~3e-7; a continuous source's action
-        already varies that much with the batch size (BLAS), a one-hot action only at ties."""
+        Where NumPy's tanh is scalar (`numpy_has_simd_tanh`), large arrays take tanh(x) = 2 sigmoid(2x) - 1:
+        torch's sigmoid then costs a third of NumPy's tanh per element, but ~5 us more per call. The two
+        agree to ~3e-7; a continuous source's action already varies that much with the batch size
+        (BLAS), a one-hot action only at ties."""
         if self.relu:
             return np.maximum(h, 0, out=h)
         if h.size < SIGMOID_TANH_SIZE:
