@@ -140,3 +140,29 @@ def test_continuous_ppo_round_trip_with_own_normalisation(tmp_path, rng):
     got = SourceBank([entry.actor])(raw)[:, 0]
     np.testing.assert_allclose(got, expected, atol=1e-5)
     assert np.all(np.abs(got) <= 1.0)  # clipped to the action bounds
+
+
+@pytest.mark.parametrize("low,high", [(-1.0, 1.0), (-2.0, 2.0), (0.0, 3.0)])
+def test_sac_actor_rescales_source_actions_from_the_bounds_or_not_at_all(rng, low, high):
+    """A_t is moved from the env's bounds to [-1, 1] before Eq. 2; bounds of [-1, 1] skip that op."""
+    from gymnasium import spaces
+
+    from multipolar_cli.training.policies import MultipolarSACPolicy
+
+    k, d = 3, 2
+    act = spaces.Box(low, high, (d,), np.float32)
+    obs_space = spaces.Dict({"obs": spaces.Box(-np.inf, np.inf, (4,), np.float32),
+                             "sources": spaces.Box(low, high, (k, d), np.float32)})
+    actor = MultipolarSACPolicy(obs_space, act, lambda _: 1e-3, net_arch=[8]).actor
+    assert actor.rescale == ((low, high) != (-1.0, 1.0))
+    with th.no_grad():
+        actor.mu.theta_agg.copy_(th.tensor(rng.uniform(0.5, 1.5, size=(k, d)), dtype=th.float32))
+    o = {"obs": th.tensor(rng.normal(size=(5, 4)), dtype=th.float32),
+         "sources": th.tensor(rng.uniform(low, high, size=(5, k, d)), dtype=th.float32)}
+    with th.no_grad():
+        mean, _, _ = actor.get_action_dist_params(o)
+        (h,) = actor.latent_pi(o["obs"])
+        scaled = 2 * (o["sources"] - low) / (high - low) - 1
+        f_agg = (actor.mu.theta_agg * scaled).mean(1)
+        expected = th.atanh(f_agg.clamp(-PRE_TANH_LIMIT, PRE_TANH_LIMIT)) + actor.mu.aux(h)
+    np.testing.assert_allclose(mean.numpy(), expected.numpy(), atol=1e-5)

@@ -87,7 +87,9 @@ class MultipolarHead(TransferHead):
             self.aux_bias = nn.Parameter(th.zeros(action_dim))
 
     def aggregate(self, a: th.Tensor) -> th.Tensor:
-        return (self.theta_agg * a).mean(dim=1)  # Eq. 2
+        # Eq. 2. Bitwise `.mean(dim=1)`, whose backward, though, divides the gradient expanded to
+        # (N, K, D) element by element: a sixth of the head's training cost at K = 64
+        return (self.theta_agg * a).sum(dim=1) / self.n_sources
 
     def agg_matrix(self) -> th.Tensor:
         """Eq. 2 as a matrix, F_agg = vec(A_t) @ M with M = [diag(theta_1); ...; diag(theta_K)] / K, of

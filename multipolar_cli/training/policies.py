@@ -234,10 +234,13 @@ class MultipolarActor(Actor):
         scale = 2.0 / (self.action_high - self.action_low)
         self.register_buffer("source_scale", scale, persistent=False)
         self.register_buffer("source_offset", -1.0 - self.action_low * scale, persistent=False)
+        # bounds of [-1, 1] already are SAC's (LunarLander, the paper's SAC env): no op at all
+        self.rescale = not (th.all(scale == 1) and th.all(self.source_offset == 0))
 
     def get_action_dist_params(self, obs):
         s, a = self.features_extractor(preprocess_sources_obs(obs))
-        a = th.addcmul(self.source_offset, a, self.source_scale)  # to SAC's [-1, 1]
+        if self.rescale:
+            a = th.addcmul(self.source_offset, a, self.source_scale)  # to SAC's [-1, 1]
         hs = self.latent_pi(s)
         mean = self.mu((hs, a))
         log_std = th.clamp(self.log_std(hs[0] if hs else s), LOG_STD_MIN, LOG_STD_MAX)
@@ -247,6 +250,14 @@ class MultipolarActor(Actor):
         data = super()._get_constructor_parameters()
         data["method"] = self.method
         return data
+
+
+class ObsOnlyCritic(ContinuousCritic):
+    """SAC's twin critics on s_t alone: SB3's `preprocess_obs` would convert A_t too (three critic
+    passes per env step), which `ObsOnlyExtractor` then drops."""
+
+    def extract_features(self, obs: dict[str, th.Tensor], features_extractor: BaseFeaturesExtractor) -> th.Tensor:
+        return features_extractor({"obs": obs["obs"].float()})
 
 
 class MultipolarSACPolicy(SACPolicy):
@@ -272,7 +283,7 @@ class MultipolarSACPolicy(SACPolicy):
     def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> ContinuousCritic:
         extractor = ObsOnlyExtractor(self.observation_space)
         critic_kwargs = self._update_features_extractor(self.critic_kwargs, extractor)
-        return ContinuousCritic(**critic_kwargs).to(self.device)
+        return ObsOnlyCritic(**critic_kwargs).to(self.device)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
