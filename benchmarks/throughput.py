@@ -55,6 +55,7 @@ import os
 import sys
 import threading
 import time
+import warnings
 
 
 def pin_to_one_cpu(argv: list[str]) -> None:
@@ -349,7 +350,9 @@ def make_target(env: str, k: int) -> tuple[Target, int]:
     cfg = resolve(family).model_copy(update={"n_envs": 1})
     bank = sources_for(env, k) if k else None
     venv = make_venv(family, mid_params(family), cfg, seed=0, bank=bank)
-    model = build_model(cfg, venv, seed=0, method="multipolar" if k else "mlp")
+    with warnings.catch_warnings():  # one env: SB3 warns that its rollout is shorter than a minibatch
+        warnings.filterwarnings("ignore", "You have specified a mini-batch size")
+        model = build_model(cfg, venv, seed=0, method="multipolar" if k else "mlp")
     obs_dim = family.make(mid_params(family)).observation_space.shape[0]
     rng = np.random.default_rng(1)
     stats = (rng.normal(size=obs_dim), rng.uniform(0.5, 2, size=obs_dim)) if cfg.normalize_obs else (None, None)
