@@ -17,8 +17,9 @@ OUTPUTS = ("argmax", "clip", "tanh")
 
 def numpy_has_simd_tanh() -> bool:
     """Whether NumPy's float32 tanh is vectorised on this CPU (its dispatch targets: AVX-512 or AVX2 with
-    FMA3 on x86, NEON, VSX, VXE). Measured 2026-12-20 on an AVX-512 EPYC: 0.2 ns a value, 2.5x faster
-    than torch's sigmoid form; on an earlier host without it, 3.6 ns, three times the sigmoid form."""
+    FMA3 on x86, NEON, VSX, VXE). Measured on an AVX-512 EPYC: 0.2-0.6 ns a value as the host's speed
+    varied (2026-12-20/21), 2-2.5x faster than torch's sigmoid form; on an earlier host without it,
+    3.6 ns, three times the sigmoid form."""
     try:
         from numpy._core._multiarray_umath import __cpu_features__ as cpu
     except ImportError:  # NumPy 1.x, or a build without the table: keep the sigmoid form for large layers
