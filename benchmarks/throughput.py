@@ -403,6 +403,22 @@ def acting_pairs(env: str, k: int, batch: int, pairs: int, block_s: float, log) 
             "ratios": [round(r, 4) for r in ratios]}
 
 
+def host_kernels() -> dict:
+    """What decides the bank's kernels, so that a table says which machine it is from."""
+    import torch
+
+    from multipolar_cli.zoo.sources import numpy_has_simd_tanh
+
+    try:
+        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+    except (OSError, StopIteration):
+        import platform
+
+        cpu = platform.processor() or platform.machine()
+    return {"cpu": cpu, "numpy": np.__version__, "numpy_simd_tanh": numpy_has_simd_tanh(),
+            "torch": torch.__version__}
+
+
 def verdict(r: dict) -> str:
     if r["goal"] is None:
         return ""
@@ -437,7 +453,7 @@ def main(argv: list[str] | None = None) -> int:
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
     load = lambda: float(open("/proc/loadavg").read().split()[0])  # noqa: E731
     results = {"host": {"cpus": os.cpu_count(), "started": time.strftime("%Y-%m-%d %H:%M"),
-                        "load_start": load()}, "training": [], "acting": []}
+                        "load_start": load(), **host_kernels()}, "training": [], "acting": []}
     for env in [] if args.no_training else envs:
         chunk = args.chunk
         for k in ([SB3_DEFAULT] if args.sb3_default else []) + ks:
@@ -452,7 +468,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\ntraining throughput: env steps per CPU second; ratio = plain CPU time / MULTIPOLAR CPU time for the "
           f"same steps,\nmedian over the interleaved pairs with its 95 % bootstrap CI "
           f"(load average {results['host']['load_start']:.1f} -> {results['host']['load_end']:.1f}, "
-          f"{os.cpu_count()} CPUs)")
+          f"{os.cpu_count()} CPUs)\n{results['host']['cpu']}; NumPy {np.__version__}, tanh SIMD "
+          f"{'yes' if results['host']['numpy_simd_tanh'] else 'no'}; torch {results['host']['torch']}")
     print(f"{'env':<13}{'algo':<5}{'method':<12}{'K':>3}{'chunk':>7}{'pairs':>6}{'plain/s':>9}{'this/s':>9}"
           f"{'ratio':>7}{'95% CI':>15}{'goal':>6}  verdict")
     for r in results["training"]:
