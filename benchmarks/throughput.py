@@ -468,7 +468,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\ntraining throughput: env steps per CPU second; ratio = plain CPU time / MULTIPOLAR CPU time for the "
           f"same steps,\nmedian over the interleaved pairs with its 95 % bootstrap CI "
           f"(load average {results['host']['load_start']:.1f} -> {results['host']['load_end']:.1f}, "
-          f"{os.cpu_count()} CPUs)\n{results['host']['cpu']}; NumPy {np.__version__}, tanh SIMD "
+          f"{os.cpu_count()} CPUs)\n{results['host']['cpu']}; NumPy {results['host']['numpy']}, tanh SIMD "
           f"{'yes' if results['host']['numpy_simd_tanh'] else 'no'}; torch {results['host']['torch']}")
     print(f"{'env':<13}{'algo':<5}{'method':<12}{'K':>3}{'chunk':>7}{'pairs':>6}{'plain/s':>9}{'this/s':>9}"
           f"{'ratio':>7}{'95% CI':>15}{'goal':>6}  verdict")

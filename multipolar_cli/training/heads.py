@@ -88,7 +88,7 @@ class MultipolarHead(TransferHead):
 
     def aggregate(self, a: th.Tensor) -> th.Tensor:
         # Eq. 2. Bitwise `.mean(dim=1)`, whose backward, though, divides the gradient expanded to
-        # (N, K, D) element by element: a sixth of the head's training cost at K = 64
+        # (N, K, D) element by element: 8 % of the head's forward + backward at K = 64, N = 256
         return (self.theta_agg * a).sum(dim=1) / self.n_sources
 
     def agg_matrix(self) -> th.Tensor:
