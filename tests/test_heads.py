@@ -118,20 +118,3 @@ def test_acting_form_without_grad_follows_theta_agg_through_training(rng, opts):
     if opts.get("adaptive_agg", True):
         assert not th.allclose(head.agg_matrix().diagonal(), th.ones(d) / k)  # rebuilt after the steps
     np.testing.assert_allclose(after.numpy(), head(x).detach().numpy(), atol=1e-6)
-
-
-@pytest.mark.parametrize("k,d", [(1, 1), (4, 2), (7, 3), (64, 2), (16, 6)])
-def test_training_form_is_bitwise_the_mean_with_its_gradients(rng, k, d):
-    """Eq. 2 as a sum over the sources divided by K (a cheaper backward) gives `.mean(dim=1)`'s values
-    and theta_agg gradients bit for bit, so runs did not change with it."""
-    head = make_head(k, d, 4)
-    with th.no_grad():
-        head.theta_agg.copy_(th.tensor(rng.uniform(0, 2, size=(k, d)), dtype=th.float32))
-    a = th.tensor(rng.normal(size=(256, k, d)), dtype=th.float32)
-    g = th.tensor(rng.normal(size=(256, d)), dtype=th.float32)
-    ours = head.aggregate(a)
-    ours.backward(g)
-    grad, head.theta_agg.grad = head.theta_agg.grad, None
-    ref = (head.theta_agg * a).mean(dim=1)
-    ref.backward(g)
-    assert th.equal(ours, ref) and th.equal(grad, head.theta_agg.grad)

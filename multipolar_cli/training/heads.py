@@ -87,9 +87,8 @@ class MultipolarHead(TransferHead):
             self.aux_bias = nn.Parameter(th.zeros(action_dim))
 
     def aggregate(self, a: th.Tensor) -> th.Tensor:
-        # Eq. 2. Bitwise `.mean(dim=1)`, whose backward, though, divides the gradient expanded to
-        # (N, K, D) element by element: 8 % of the head's forward + backward at K = 64, N = 256
-        return (self.theta_agg * a).sum(dim=1) / self.n_sources
+        # Eq. 2 (a sum then a division by K is bitwise the same, and measured no faster: README, Benchmarks)
+        return (self.theta_agg * a).mean(dim=1)
 
     def agg_matrix(self) -> th.Tensor:
         """Eq. 2 as a matrix, F_agg = vec(A_t) @ M with M = [diag(theta_1); ...; diag(theta_K)] / K, of
