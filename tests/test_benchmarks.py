@@ -49,3 +49,30 @@ def test_lockstep_trains_both_models_in_turns(throughput, env):
         assert all(r == every for r in runs[:-2]), runs
     # SAC steps every optimizer: actor, critic and the entropy coefficient's
     assert len(throughput.optimizers(plain)) == (1 if env == "cartpole" else 3)
+
+
+@pytest.mark.parametrize("env", ["cartpole", "acrobot"])  # joint first layer; per-source statistics
+def test_shared_weights_bank_acts_with_its_first_sources_weights(throughput, env):
+    import dataclasses
+
+    import numpy as np
+
+    from multipolar_cli.zoo.sources import SourceBank
+
+    spec = importlib.util.spec_from_file_location("bank_memory", ROOT / "benchmarks" / "bank_memory.py")
+    bank_memory = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bank_memory)
+    model, _, _ = throughput.make_model(env, 5)
+    venv = model.env
+    while not hasattr(venv, "bank"):
+        venv = venv.venv
+    first = venv.bank.sources[0]
+    obs = np.random.default_rng(0).normal(size=(9, first.obs_dim)).astype(np.float32)
+    before = venv.bank(obs)
+    assert bank_memory.share_weights(model) > 0
+    shared = venv.bank(obs)
+    # each source keeps its own observation statistics (Acrobot's), with the first source's layers
+    copies = SourceBank([dataclasses.replace(s, weights=first.weights, biases=first.biases)
+                         for s in venv.bank.sources])(obs)
+    np.testing.assert_allclose(shared, copies, atol=1e-6)
+    assert not np.allclose(before, shared)  # the other four sources' own weights are gone

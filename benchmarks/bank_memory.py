@@ -1,0 +1,80 @@
+"""What the source bank's memory traffic costs a training run: MULTIPOLAR against itself with one
+set of source weights shared by all K sources (the same ops and shapes, 1/K of the bank's data).
+
+    .venv/bin/python benchmarks/bank_memory.py --env cartpole --k 64
+    .venv/bin/python benchmarks/bank_memory.py --env lunarlander --k 4 --pairs 30
+    .venv/bin/python benchmarks/bank_memory.py --env cartpole --k 64 --control   # both real: the harness's own bias
+
+Both models are `throughput.make_model(env, k)` and train in lockstep (`throughput.Lockstep`),
+pinned to one CPU; a pair is one chunk of each, each going first once. The ratio is real-bank CPU
+time / shared-bank CPU time (> 1: the shared bank is faster), median over pairs with a 95 %
+bootstrap CI. The shared bank gives other actions, so the two runs part; on CartPole and
+LunarLander a step's cost does not depend on the actions taken. `--control` times two real models
+the same way: what the harness gives for no difference (on this host 1.001 for CartPole K = 64,
+1.01 for LunarLander K = 4). Run it alone on the machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import throughput as T
+
+if __name__ == "__main__":
+    T.pin_to_one_cpu(sys.argv)
+
+import numpy as np  # noqa: E402
+
+from multipolar_cli.training.runner import set_threads  # noqa: E402
+
+
+def bank_of(model):
+    venv = model.env
+    while not hasattr(venv, "bank"):
+        venv = venv.venv
+    return venv.bank
+
+
+def share_weights(model) -> int:
+    """Every source of the model's bank reads the first source's weights (broadcast views, stride 0):
+    the same matmuls over 1/K of the data. Returns the bytes of weights the bank reads per call before."""
+    mlp = bank_of(model)._single
+    if mlp is None:
+        raise SystemExit("the bank must be one stack of same-shaped MLP sources")
+    before = sum(w.nbytes for w in mlp.weights)
+    mlp.w1_joint = np.ascontiguousarray(np.tile(mlp.w1_joint[:, :mlp.hidden0], (1, mlp.n)))
+    mlp.weights[0] = np.broadcast_to(mlp.weights[0][:1], mlp.weights[0].shape)
+    mlp.biases[0] = np.broadcast_to(mlp.biases[0][:1], mlp.biases[0].shape)
+    mlp.hidden_layers = [(np.broadcast_to(w[:1], w.shape), np.broadcast_to(b[:1], b.shape))
+                         for w, b in mlp.hidden_layers]
+    return before
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--env", default="cartpole", choices=T.ENVS)
+    ap.add_argument("--k", type=int, default=64)
+    ap.add_argument("--pairs", type=int, default=40)
+    ap.add_argument("--control", action="store_true", help="both models with the real bank")
+    ap.add_argument("--cpu", type=int, default=None, help="as throughput.py's")
+    args = ap.parse_args(argv)
+    set_threads(1)
+    (real, chunk, warm), (shared, _, _) = T.make_model(args.env, args.k), T.make_model(args.env, args.k)
+    nbytes = sum(w.nbytes for w in bank_of(shared)._single.weights) if args.control else share_weights(shared)
+    for m in (real, shared):
+        m.learn(warm, reset_num_timesteps=False)
+    lock = T.Lockstep((real, shared), T.LOCKSTEP)
+    ratios = []
+    for _ in range(args.pairs):
+        a, b = lock.run(real, chunk), lock.run(shared, chunk)
+        ratios.append((a[id(real)] + b[id(real)]) / (a[id(shared)] + b[id(shared)]))
+    med, lo, hi = T.bootstrap_median(ratios)
+    other = "real (control)" if args.control else "shared-weights"
+    print(f"{args.env} K={args.k}: the bank's weights {nbytes / 2**20:.2f} MiB; real / {other} CPU time "
+          f"{med:.4f} (95 % CI {lo:.4f}-{hi:.4f}), {args.pairs} pairs in lockstep")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
