@@ -10,8 +10,8 @@ pinned to one CPU; a pair is one chunk of each, each going first once. The ratio
 time / shared-bank CPU time (> 1: the shared bank is faster), median over pairs with a 95 %
 bootstrap CI. The shared bank gives other actions, so the two runs part; on CartPole and
 LunarLander a step's cost does not depend on the actions taken. `--control` times two real models
-the same way: what the harness gives for no difference (on this host 1.001 for CartPole K = 64,
-1.01 for LunarLander K = 4). Run it alone on the machine.
+the same way: what the harness gives for no difference (on this host 1.003 (0.992-1.008) for
+CartPole K = 64, 2026-12-21). Run it alone on the machine.
 """
 
 from __future__ import annotations
@@ -19,12 +19,13 @@ from __future__ import annotations
 import argparse
 import sys
 
-import throughput as T
+from pinning import pin_to_one_cpu
 
 if __name__ == "__main__":
-    T.pin_to_one_cpu(sys.argv)
+    pin_to_one_cpu(sys.argv)  # before throughput's imports start NumPy's and torch's threads
 
 import numpy as np  # noqa: E402
+import throughput as T  # noqa: E402
 
 from multipolar_cli.training.runner import set_threads  # noqa: E402
 
