@@ -118,3 +118,15 @@ def test_acting_form_without_grad_follows_theta_agg_through_training(rng, opts):
     if opts.get("adaptive_agg", True):
         assert not th.allclose(head.agg_matrix().diagonal(), th.ones(d) / k)  # rebuilt after the steps
     np.testing.assert_allclose(after.numpy(), head(x).detach().numpy(), atol=1e-6)
+
+
+@pytest.mark.parametrize("k,d", [(1, 1), (4, 2), (7, 3)])
+def test_agg_matrix_is_the_stacked_diagonals_of_theta_over_k(rng, k, d):
+    head = make_head(k, d, 4)
+    with th.no_grad():  # negative entries too: an unconstrained theta_agg can go below 0
+        head.theta_agg.copy_(th.tensor(rng.uniform(-2, 2, size=(k, d)), dtype=th.float32))
+    ref = th.cat([th.diag(t) for t in head.theta_agg.detach() / k])  # [diag(theta_1); ...; diag(theta_K)] / K
+    assert th.equal(head.agg_matrix(), ref)
+    a = th.tensor(rng.normal(size=(9, k, d)), dtype=th.float32)
+    np.testing.assert_allclose((a.flatten(1) @ head.agg_matrix()).numpy(),
+                               head.aggregate(a).detach().numpy(), rtol=1e-6, atol=1e-6)
