@@ -99,10 +99,10 @@ class MultipolarHead(TransferHead):
         key = (theta.data_ptr(), theta._version)
         if getattr(self, "_agg_key", None) != key:
             k, d = theta.shape
-            with th.no_grad():  # theta / K written onto the diagonals: two ops (SAC rebuilds M at every step)
-                agg = th.zeros(k * d, d, dtype=theta.dtype, device=theta.device)
-                th.div(theta, k, out=agg.view(k, d, d).diagonal(dim1=1, dim2=2))
-            self._agg, self._agg_key = agg, key
+            # (not theta / K written into a zero matrix's diagonal view: ONNX's tracer drops that write)
+            with th.no_grad():
+                self._agg = ((theta / k)[:, :, None] * th.eye(d, dtype=theta.dtype)).reshape(k * d, d)
+            self._agg_key = key
         return self._agg
 
     def residual(self, hs: tuple[th.Tensor, ...]) -> th.Tensor:
