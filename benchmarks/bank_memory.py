@@ -30,26 +30,23 @@ import throughput as T  # noqa: E402
 from multipolar_cli.training.runner import set_threads  # noqa: E402
 
 
-def bank_of(model):
-    venv = model.env
-    while not hasattr(venv, "bank"):
-        venv = venv.venv
-    return venv.bank
-
-
 def share_weights(model) -> int:
     """Every source of the model's bank reads the first source's weights (broadcast views, stride 0):
     the same matmuls over 1/K of the data. Returns the bytes of weights the bank reads per call before."""
-    mlp = bank_of(model)._single
+    mlp = model.env.bank._single  # (SB3's VecEnvWrapper finds `bank` on SourceActions, under VecNormalize too)
     if mlp is None:
         raise SystemExit("the bank must be one stack of same-shaped MLP sources")
-    before = sum(w.nbytes for w in mlp.weights)
+    before = weight_bytes(mlp)
     mlp.w1_joint = np.ascontiguousarray(np.tile(mlp.w1_joint[:, :mlp.hidden0], (1, mlp.n)))
     mlp.weights[0] = np.broadcast_to(mlp.weights[0][:1], mlp.weights[0].shape)
     mlp.biases[0] = np.broadcast_to(mlp.biases[0][:1], mlp.biases[0].shape)
     mlp.hidden_layers = [(np.broadcast_to(w[:1], w.shape), np.broadcast_to(b[:1], b.shape))
                          for w, b in mlp.hidden_layers]
     return before
+
+
+def weight_bytes(mlp) -> int:
+    return sum(w.nbytes for w in mlp.weights)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -62,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     set_threads(1)
     (real, chunk, warm), (shared, _, _) = T.make_model(args.env, args.k), T.make_model(args.env, args.k)
-    nbytes = sum(w.nbytes for w in bank_of(shared)._single.weights) if args.control else share_weights(shared)
+    nbytes = weight_bytes(shared.env.bank._single) if args.control else share_weights(shared)
     for m in (real, shared):
         m.learn(warm, reset_num_timesteps=False)
     lock = T.Lockstep((real, shared), T.LOCKSTEP)

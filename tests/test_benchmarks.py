@@ -63,16 +63,14 @@ def test_shared_weights_bank_acts_with_its_first_sources_weights(throughput, env
     bank_memory = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bank_memory)
     model, _, _ = throughput.make_model(env, 5)
-    venv = model.env
-    while not hasattr(venv, "bank"):
-        venv = venv.venv
-    first = venv.bank.sources[0]
+    bank = model.env.bank
+    first = bank.sources[0]
     obs = np.random.default_rng(0).normal(size=(9, first.obs_dim)).astype(np.float32)
-    before = venv.bank(obs)
+    before = bank(obs)
     assert bank_memory.share_weights(model) > 0
-    shared = venv.bank(obs)
+    shared = bank(obs)
     # each source keeps its own observation statistics (Acrobot's), with the first source's layers
     copies = SourceBank([dataclasses.replace(s, weights=first.weights, biases=first.biases)
-                         for s in venv.bank.sources])(obs)
+                         for s in bank.sources])(obs)
     np.testing.assert_allclose(shared, copies, atol=1e-6)
     assert not np.allclose(before, shared)  # the other four sources' own weights are gone
