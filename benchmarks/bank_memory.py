@@ -38,10 +38,10 @@ def share_weights(model) -> int:
         raise SystemExit("the bank must be one stack of same-shaped MLP sources")
     before = weight_bytes(mlp)
     mlp.w1_joint = np.ascontiguousarray(np.tile(mlp.w1_joint[:, :mlp.hidden0], (1, mlp.n)))
-    mlp.weights[0] = np.broadcast_to(mlp.weights[0][:1], mlp.weights[0].shape)
-    mlp.biases[0] = np.broadcast_to(mlp.biases[0][:1], mlp.biases[0].shape)
-    mlp.hidden_layers = [(np.broadcast_to(w[:1], w.shape), np.broadcast_to(b[:1], b.shape))
-                         for w, b in mlp.hidden_layers]
+    mlp.weights = [np.broadcast_to(w[:1], w.shape) for w in mlp.weights]
+    mlp.biases = [np.broadcast_to(b[:1], b.shape) for b in mlp.biases]
+    mlp.b1_joint = np.tile(mlp.b1_joint[:mlp.hidden0], mlp.n)
+    mlp.reset_tiles()
     return before
 
 

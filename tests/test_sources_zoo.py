@@ -62,6 +62,22 @@ def test_bank_matches_each_source_alone_with_its_own_statistics(rng, output):
         np.testing.assert_allclose(a[:, k], numpy_reference(actor, obs), atol=1e-5)
 
 
+@pytest.mark.parametrize("norm", [True, False])
+def test_bank_gives_the_same_actions_at_every_batch_size_with_tiled_or_broadcast_biases(rng, monkeypatch, norm):
+    import multipolar_cli.zoo.sources as sources
+
+    actors = [random_actor(rng, output="argmax", hidden=(8, 8), norm=norm) for _ in range(6)]
+    obs = rng.normal(size=(40, 4)) * 4
+    tiled = SourceBank(actors)
+    for n in (1, 9, 40, 9):  # (9 twice: from its cached tiles)
+        np.testing.assert_array_equal(tiled(obs[:n]), np.stack([numpy_reference(a, obs[:n]) for a in actors], 1))
+    assert {9, 40} <= set(tiled._single._tiles)
+    monkeypatch.setattr(sources, "TILED_FLOATS", 0)  # past the budget: the broadcast biases, the same sums
+    broadcast = SourceBank(actors)
+    np.testing.assert_array_equal(broadcast(obs), tiled(obs))
+    assert set(broadcast._single._tiles) == {1}
+
+
 def test_each_source_uses_its_own_normalisation(rng):
     s1 = random_actor(rng)
     s2 = SourceActor(s1.weights, s1.biases, s1.activation, s1.output, obs_mean=s1.obs_mean + 5.0, obs_var=s1.obs_var * 9)

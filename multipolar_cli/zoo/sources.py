@@ -114,6 +114,10 @@ def normalize_obs(obs: np.ndarray, mean: np.ndarray, std: np.ndarray, clip: floa
     return np.clip(z, -clip, clip, out=np.empty(z.shape, np.float32))
 
 
+# the most bias values a stack keeps tiled to batch sizes it has seen (8 MiB)
+TILED_FLOATS = 2**21
+
+
 class _StackedMLP:
     """G same-shaped sources, weights stacked to (G, in, out): one batched matmul per layer.
 
@@ -133,7 +137,6 @@ class _StackedMLP:
         self.w1_joint = np.ascontiguousarray(np.concatenate([s.weights[0].T for s in sources], axis=1),
                                              dtype=np.float32)
         self.b1_joint = np.concatenate([s.biases[0] for s in sources]).astype(np.float32)
-        self.hidden_layers = list(zip(self.weights[1:], self.biases[1:]))
         self.relu = s0.activation == "relu"
         self.output = s0.output
         self.action_dim = s0.action_dim
@@ -150,12 +153,13 @@ class _StackedMLP:
                 clip[g] = s.obs_clip
         self.mean, self.std, self.clip = mean, std, clip
         self.eye = np.eye(self.action_dim, dtype=np.float32)
+        self.reset_tiles()
         if s0.output != "argmax":
             self.low = np.stack([s.action_low for s in sources]).astype(np.float32)[:, None, :]
             self.high = np.stack([s.action_high for s in sources]).astype(np.float32)[:, None, :]
 
     def _activate(self, h: np.ndarray) -> np.ndarray:
-        """In place (on a strided view too: both libraries walk it in memory order).
+        """In place.
 
         Where NumPy's tanh is scalar (`numpy_has_simd_tanh`), large arrays take tanh(x) = 2 sigmoid(2x) - 1:
         torch's sigmoid then costs a third of NumPy's tanh per element, but ~5 us more per call. The two
@@ -173,20 +177,48 @@ class _StackedMLP:
         h -= 1
         return h
 
+    def reset_tiles(self) -> None:
+        """Forget the tiled biases (after the weights or biases are replaced)."""
+        # at N = 1 a bias is its own tile; without statistics layer 1 adds its joint bias (N, G*H)
+        self._tiles: dict[int, list[np.ndarray]] = {1: [self.biases[0] if self.normalized else self.b1_joint,
+                                                        *self.biases[1:]]}
+        self._tiled_floats = 0
+
+    def _biases_for(self, n: int) -> list[np.ndarray]:
+        """Each layer's biases repeated to the batch: (G, n, out), or (n, G*H) for the joint layer 1.
+        Adding a broadcast bias runs NumPy's inner loop over many short rows; adding a tile is one pass
+        over contiguous memory, the same sums (at K = 64, N = 8: 4-8 us less a layer). Cached per batch
+        size, TILED_FLOATS in all; past that, the broadcast biases."""
+        tiles = self._tiles.get(n)
+        if tiles is None:
+            size = n * sum(b.size for b in self.biases)
+            if self._tiled_floats + size > TILED_FLOATS:
+                return self._tiles[1]
+            tiles = [np.ascontiguousarray(np.broadcast_to(b, (self.n, n, b.shape[2]) if b.ndim == 3 else (n, b.size)))
+                     for b in self._tiles[1]]
+            self._tiles[n] = tiles
+            self._tiled_floats += size
+        return tiles
+
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         """(N, obs_dim) raw observations -> (N, G, D) actions."""
+        n = len(obs)
+        biases = self._tiles.get(n) or self._biases_for(n)
         if self.normalized:  # each source sees the observation normalised with its own statistics
             h = np.matmul(normalize_obs(obs[None], self.mean, self.std, self.clip), self.weights[0])
-            h += self.biases[0]
-        else:  # one GEMM for all G sources, (N, G*H), its bias added while contiguous, seen as (G, N, H)
+        else:  # one GEMM for all G sources: (N, G*H)
             h = obs.astype(np.float32, copy=False) @ self.w1_joint
-            h += self.b1_joint
-            h = h.reshape(len(obs), self.n, self.hidden0).transpose(1, 0, 2)
-        for w, b in self.hidden_layers:
-            h = np.matmul(self._activate(h), w)
-            h += b
-        if self.output == "argmax":
-            return self.eye[h.argmax(-1).T]  # one-hot, built directly in (N, G, D) order
+        h += biases[0]
+        for l in range(1, len(self.weights)):
+            h = self._activate(h)
+            if h.ndim == 2:  # the joint layer, activated while contiguous, seen as (G, N, H)
+                h = h.reshape(n, self.n, self.hidden0).transpose(1, 0, 2)
+            h = np.matmul(h, self.weights[l])
+            h += biases[l]
+        if h.ndim == 2:  # (a single layer)
+            h = h.reshape(n, self.n, self.hidden0).transpose(1, 0, 2)
+        if self.output == "argmax":  # one-hot, built directly in (N, G, D) order (take: 7x eye[idx] here)
+            return self.eye.take(h.argmax(-1).T, axis=0)
         if self.output == "clip":
             h = np.clip(h, self.low, self.high, out=h)
         else:  # SAC: tanh squashing, then SB3's unscale_action to the env's bounds
