@@ -166,3 +166,18 @@ def test_sac_actor_rescales_source_actions_from_the_bounds_or_not_at_all(rng, lo
         f_agg = (actor.mu.theta_agg * scaled).mean(1)
         expected = th.atanh(f_agg.clamp(-PRE_TANH_LIMIT, PRE_TANH_LIMIT)) + actor.mu.aux(h)
     np.testing.assert_allclose(mean.numpy(), expected.numpy(), atol=1e-5)
+
+
+def test_pre_tanh_clip_is_exact_and_passes_the_gradient_straight_through():
+    from multipolar_cli.training.heads import to_pre_tanh_
+
+    a = th.tensor([[[-1.5, 0.3, 0.99, 0.5]], [[2.0, -0.2, 0.1, -0.99]]])  # (N=2, K=1, D=4)
+    theta = th.tensor([[1.0, 2.0, 1.0, 1.9]], requires_grad=True)
+    f_agg = (theta * a).mean(dim=1)
+    clipped = f_agg.detach().clamp(-PRE_TANH_LIMIT, PRE_TANH_LIMIT)
+    assert bool((f_agg.detach().abs() > PRE_TANH_LIMIT).any())  # (some values are clipped)
+    out = to_pre_tanh_(f_agg)
+    assert th.equal(out, th.atanh(clipped))  # exactly clip, then atanh
+    out.sum().backward()
+    # d atanh(clip(theta * a)) / d theta = a / (1 - clip^2): the clip's own derivative taken as 1
+    np.testing.assert_allclose(theta.grad[0], (a[:, 0] / (1 - clipped ** 2)).sum(0), rtol=1e-6)

@@ -206,7 +206,7 @@ def to_onnx(target: Target) -> Any:
     graph = TargetGraph(target).eval()
     obs_dim = _obs_dim(target)
     buf = io.BytesIO()
-    th.onnx.register_custom_op_symbolic("aten::atanh", _atanh, OPSET)  # SAC heads (to_pre_tanh)
+    th.onnx.register_custom_op_symbolic("aten::atanh", _atanh, OPSET)  # SAC heads (to_pre_tanh_)
     # The TorchScript exporter (deprecated in torch 2.9, still shipped) exports these graphs in ~1 s;
     # torch.export's needs onnxscript, takes ~12 s, and fails on SAC's deterministic path (SB3 builds a
     # torch Normal, whose argument checks are data-dependent). Those checks are switched off while tracing.

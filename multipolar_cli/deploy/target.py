@@ -84,7 +84,7 @@ class Target:
         if self._sac:
             a = a * self._scale + self._offset
         f_agg = a.reshape(len(a), -1) @ self._head.agg_matrix().numpy()  # Eq. 2
-        if self._sac:  # pre-squash space, as heads.to_pre_tanh
+        if self._sac:  # pre-squash space, as heads.to_pre_tanh_
             f_agg = np.arctanh(np.clip(f_agg, -PRE_TANH_LIMIT, PRE_TANH_LIMIT))
         with th.no_grad():
             f_aux = self._head.aux(self._aux_net(th.from_numpy(x))) if self._aux_net is not None \

@@ -19,17 +19,20 @@ from torch import nn
 PRE_TANH_LIMIT = 0.98
 
 
-def to_pre_tanh(x: th.Tensor) -> th.Tensor:
+def to_pre_tanh_(x: th.Tensor) -> th.Tensor:
     """An action in [-1, 1] as the pre-squash value whose tanh it is, within ±PRE_TANH_LIMIT.
 
     The clip passes gradients straight through, so theta_agg keeps learning where the aggregate
-    lies beyond the limit (or beyond the bounds, theta_agg being unconstrained). Without grad there
-    is no gradient to pass: the plain clip, two ops fewer.
+    lies beyond the limit (or beyond the bounds, theta_agg being unconstrained). It clips `x` in
+    place, through a detached alias that autograd does not record: one op, not the three of
+    x + (clip(x) - x).detach(), and exactly clip(x). So `x` must be a fresh result whose own
+    backward does not read it (a sum, a mean, a matmul), as every caller's is. Without grad (acting,
+    targets, the ONNX export, whose tracer would not see a write through an alias) the plain clip.
     """
     if not th.is_grad_enabled():
         return th.atanh(x.clamp(-PRE_TANH_LIMIT, PRE_TANH_LIMIT))
-    clipped = x + (x.clamp(-PRE_TANH_LIMIT, PRE_TANH_LIMIT) - x).detach()
-    return th.atanh(clipped)
+    x.detach().clamp_(-PRE_TANH_LIMIT, PRE_TANH_LIMIT)
+    return th.atanh(x)
 
 
 def small_linear(n_in: int, n_out: int) -> nn.Linear:
@@ -115,10 +118,10 @@ class MultipolarHead(TransferHead):
             # half the cost of the form below; equal to it up to float32 rounding (the order of the sum)
             if not self.pre_tanh:
                 return th.addmm(self.residual(hs), a.flatten(1), self.agg_matrix())  # Eqs. 2-3 in one op
-            return to_pre_tanh(a.flatten(1) @ self.agg_matrix()) + self.residual(hs)
+            return to_pre_tanh_(a.flatten(1) @ self.agg_matrix()) + self.residual(hs)
         f_agg = self.aggregate(a)
         if self.pre_tanh:
-            f_agg = to_pre_tanh(f_agg)
+            f_agg = to_pre_tanh_(f_agg)
         return f_agg + self.residual(hs)  # Eq. 3
 
 
@@ -171,7 +174,7 @@ class A2THead(TransferHead):
             # log of a distribution is a valid logit vector; the floor keeps log 0 (a source's
             # zero-probability actions under full attention) finite for the entropy and its gradient
             return th.log(f.clamp_min(th.finfo(f.dtype).tiny))
-        return to_pre_tanh(f) if self.pre_tanh else f
+        return to_pre_tanh_(f) if self.pre_tanh else f
 
 
 # method name -> (head class, its options). "rpl" is MULTIPOLAR with K = 1 (paper section 4.1).
