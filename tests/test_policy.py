@@ -132,6 +132,7 @@ def small_transfer(rng, family_name, overrides):
 @pytest.mark.parametrize("family_name,overrides", [
     ("cartpole", {"n_envs": 2, "n_steps": 32, "batch_size": 32}),  # PPO
     ("lunarlander", {"learning_starts": 32, "batch_size": 32}),  # SAC
+    ("lunarlander", {"learning_starts": 32, "batch_size": 32, "normalize_obs": True}),  # SAC under VecNormalize
 ])
 def test_foreach_adam_trains_bitwise_like_sb3_default(rng, monkeypatch, family_name, overrides):
     # our optimizer setting is a speed-up only: same seed, same weights as with SB3's default Adam
@@ -158,6 +159,7 @@ def test_foreach_adam_trains_bitwise_like_sb3_default(rng, monkeypatch, family_n
 @pytest.mark.parametrize("family_name,overrides", [
     ("cartpole", {"n_envs": 2, "n_steps": 32, "batch_size": 16}),  # PPO
     ("lunarlander", {"learning_starts": 32, "batch_size": 32}),  # SAC
+    ("lunarlander", {"learning_starts": 32, "batch_size": 32, "normalize_obs": True}),  # SAC under VecNormalize
 ])
 def test_sources_buffers_train_bitwise_like_sb3s(rng, monkeypatch, family_name, overrides):
     # the buffers that skip a copy per minibatch are a speed-up only: same seed, same weights
@@ -169,6 +171,8 @@ def test_sources_buffers_train_bitwise_like_sb3s(rng, monkeypatch, family_name, 
 
     def trained():
         model, weights = train()
+        # (under VecNormalize the buffer normalises the sampled "obs" itself)
+        assert (model.get_vec_normalize_env() is not None) == overrides.get("normalize_obs", False)
         return weights, type(model.rollout_buffer if cfg.algorithm == "ppo" else model.replay_buffer)
 
     ours, ours_cls = trained()
