@@ -4,6 +4,7 @@
     .venv/bin/python benchmarks/throughput.py --quick                   # all four envs, K = 4 (~20 min)
     .venv/bin/python benchmarks/throughput.py                           # K = 1, 4, 16, 64, PAIRS (hours)
     .venv/bin/python benchmarks/throughput.py --envs cartpole --k 4,16,64 --json out.json
+    .venv/bin/python benchmarks/throughput.py --envs cartpole --k 64 --repeats 3 --no-acting
 
 Measurement. For each env and K, a plain model and a MULTIPOLAR model are built in this process
 and both warmed up. Each pair then trains both models for one chunk, continuing the same runs
@@ -17,7 +18,11 @@ The process is pinned to one CPU. A chunk's cost is the CPU time of the model's 
 `train`), less the hand-overs: time spent waiting for a CPU is not counted, which wall time would.
 The ratio of a pair is plain CPU time / MULTIPOLAR CPU time for the same env steps (a throughput
 ratio); the table gives the median over pairs with a 95 % bootstrap CI (scipy, percentile, pairs
-resampled).
+resampled). That CI is one process's: between two processes of the same code a ratio can move by
+1-1.5 % (2026-12-21), more than the CI's width. `--repeats R` measures each training row in R fresh
+processes, one after another, and pools their pairs; its CI resamples the processes, then the pairs
+within each (`hierarchical_median`), so it covers those offsets too, and each process's figure is
+printed below the table.
 
 Why lockstep: this host's speed changes by tens of percent within milliseconds, and its two vCPUs
 run at different speeds. Alternating whole chunks (`--lockstep 0`: A B B A ..., the order flipping
@@ -66,6 +71,7 @@ import numpy as np  # noqa: E402
 
 from multipolar_cli.deploy.target import Target  # noqa: E402
 from multipolar_cli.envs import get_family  # noqa: E402
+from multipolar_cli.fileio import atomic_write_json  # noqa: E402
 from multipolar_cli.training.config import resolve  # noqa: E402
 from multipolar_cli.training.jobs import build_model, make_venv  # noqa: E402
 from multipolar_cli.training.runner import set_threads  # noqa: E402
@@ -165,6 +171,48 @@ def bootstrap_median(ratios: list[float], seed: int = 0) -> tuple[float, float, 
     res = stats.bootstrap((x,), np.median, n_resamples=10_000, confidence_level=0.95, method="percentile",
                           random_state=np.random.default_rng(seed))
     return float(np.median(x)), float(res.confidence_interval.low), float(res.confidence_interval.high)
+
+
+def hierarchical_median(runs: list[list[float]], n: int = 10_000, seed: int = 0) -> tuple[float, float, float]:
+    """Median of the pooled pair ratios of R runs (processes), with a 95 % bootstrap CI that resamples the
+    runs and then the pairs within each (percentile). A run's own CI covers only its pairs' spread; between
+    two processes of the same code the ratio can move by more (the memory layout, the host's state), and
+    this CI covers that too: with a single run it is that run's pair CI."""
+    rng = np.random.default_rng(seed)
+    runs = [np.asarray(r, dtype=np.float64) for r in runs]
+    stats = np.empty(n)
+    for i in range(n):
+        picked = [runs[j] for j in rng.integers(len(runs), size=len(runs))]
+        stats[i] = np.median(np.concatenate([rng.choice(r, size=len(r)) for r in picked]))
+    lo, hi = np.percentile(stats, [2.5, 97.5])
+    return float(np.median(np.concatenate(runs))), float(lo), float(hi)
+
+
+def repeated_training_row(env: str, k: int, pairs: int, args, log) -> dict:
+    """One training row measured in `args.repeats` fresh processes of this script, one after another (each
+    pinned and warmed up anew), pooled: `hierarchical_median` over their pairs, each run's own figure kept."""
+    import subprocess
+    import tempfile
+    from pathlib import Path
+
+    rows = []
+    for r in range(args.repeats):
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / "row.json"
+            cmd = [sys.executable, "-u", os.path.abspath(__file__), "--envs", env, f"--k={k}", "--pairs", str(pairs),
+                   "--lockstep", str(args.lockstep), "--no-acting", "--json", str(out)]
+            cmd += ["--chunk", str(args.chunk)] if args.chunk else []
+            cmd += [f"--cpu={args.cpu}"] if args.cpu is not None else []
+            subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)  # (its pairs are logged to stderr)
+            rows.append(json.loads(out.read_text())["training"][0])
+        log(f"{env} K={k} run {r + 1}/{args.repeats}: ratio {rows[-1]['ratio']:.3f} "
+            f"({rows[-1]['ci_low']:.3f}-{rows[-1]['ci_high']:.3f})")
+    med, lo, hi = hierarchical_median([row["ratios"] for row in rows])
+    return {**rows[0], "ratio": med, "ci_low": lo, "ci_high": hi, "pairs": sum(row["pairs"] for row in rows),
+            "plain_steps_per_cpu_s": float(np.median([row["plain_steps_per_cpu_s"] for row in rows])),
+            "steps_per_cpu_s": float(np.median([row["steps_per_cpu_s"] for row in rows])),
+            "ratios": [x for row in rows for x in row["ratios"]], "repeats": len(rows),
+            "runs": [{key: row[key] for key in ("ratio", "ci_low", "ci_high", "pairs")} for row in rows]}
 
 
 def cpu_seconds(fn) -> float:
@@ -436,8 +484,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sb3-default", action="store_true", help="also SB3 as shipped against the reference")
     ap.add_argument("--no-training", action="store_true")
     ap.add_argument("--no-acting", action="store_true")
+    ap.add_argument("--repeats", type=int, default=1, metavar="R",
+                    help="measure each training row in R fresh processes, one after another, and pool them: the "
+                    "CI then covers the offsets between processes too (`hierarchical_median`)")
     ap.add_argument("--json", default=None, help="also write the results to this file")
     args = ap.parse_args(argv)
+    if args.repeats < 1:
+        ap.error("--repeats must be at least 1")
     set_threads(1)  # torch and BLAS, as every `multipolar` run
     envs = args.envs.split(",")
     ks = [4] if args.quick and args.k == "1,4,16,64" else [int(x) for x in args.k.split(",")]
@@ -449,7 +502,8 @@ def main(argv: list[str] | None = None) -> int:
     for env in [] if args.no_training else envs:
         chunk = args.chunk
         for k in ([SB3_DEFAULT] if args.sb3_default else []) + ks:
-            results["training"].append(training_pairs(env, k, pairs_for(env), chunk, log, args.lockstep))
+            results["training"].append(training_pairs(env, k, pairs_for(env), chunk, log, args.lockstep)
+                                       if args.repeats == 1 else repeated_training_row(env, k, pairs_for(env), args, log))
     for env in [] if args.no_acting else [e for e in envs if e in ("cartpole", "hopper", "lunarlander")]:
         for batch in (1, 1024):
             for k in ks:
@@ -458,7 +512,8 @@ def main(argv: list[str] | None = None) -> int:
     results["host"]["load_end"] = load()
 
     print(f"\ntraining throughput: env steps per CPU second; ratio = plain CPU time / MULTIPOLAR CPU time for the "
-          f"same steps,\nmedian over the interleaved pairs with its 95 % bootstrap CI "
+          f"same steps,\nmedian over the interleaved pairs with its 95 % bootstrap CI"
+          f"{f' (pairs of {args.repeats} processes pooled; the CI resamples processes, then pairs)' if args.repeats > 1 else ''} "
           f"(load average {results['host']['load_start']:.1f} -> {results['host']['load_end']:.1f}, "
           f"{os.cpu_count()} CPUs)\n{results['host']['cpu']}; NumPy {results['host']['numpy']}, tanh SIMD "
           f"{'yes' if results['host']['numpy_simd_tanh'] else 'no'}; torch {results['host']['torch']}")
@@ -469,6 +524,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{r['env']:<13}{r['algorithm']:<5}{r['method']:<12}{r['K']:>3}{r['chunk']:>7}{r['pairs']:>6}"
               f"{r['plain_steps_per_cpu_s']:>9,.0f}{r['steps_per_cpu_s']:>9,.0f}{r['ratio']:>7.3f}"
               f"{r['ci_low']:>8.3f}-{r['ci_high']:.3f}{goal:>6}  {verdict(r)}")
+    for r in results["training"]:
+        if "runs" in r:
+            print(f"  {r['env']} K={r['K']}, each process: " + ", ".join(
+                f"{x['ratio']:.3f} ({x['ci_low']:.3f}-{x['ci_high']:.3f})" for x in r["runs"]))
     if results["acting"]:
         print("\nacting: Target.act actions per CPU second, K sources + policy vs a plain MLP target of the same size"
               "\nthrough the same lean Target.act (ratio), and vs that MLP acting through SB3's predict (ratio SB3,"
@@ -482,8 +541,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{r['ratio']:>7.3f}{r['ci_low']:>8.3f}-{r['ci_high']:.3f}"
                   f"{r['sb3_ratio']:>10.3f}{r['sb3_ci_low']:>8.3f}-{r['sb3_ci_high']:.3f}{goal:>6}  {verdict(r)}")
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(results, f, indent=2)
+        atomic_write_json(args.json, results)
     return 0
 
 

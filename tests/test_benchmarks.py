@@ -1,12 +1,15 @@
-"""The throughput benchmark's lockstep: both models train the steps asked, taking turns as told."""
+"""The throughput benchmark: its lockstep (both models train the steps asked, taking turns as told) and its
+rows repeated in fresh processes."""
 
 from __future__ import annotations
 
 import importlib.util
 import itertools
+import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -74,3 +77,29 @@ def test_shared_weights_bank_acts_with_its_first_sources_weights(throughput, env
                          for s in bank.sources])(obs)
     np.testing.assert_allclose(shared, copies, atol=1e-6)
     assert not np.allclose(before, shared)  # the other four sources' own weights are gone
+
+
+def test_the_repeated_rows_ci_covers_the_offsets_between_processes(throughput):
+    rng = np.random.default_rng(0)
+    # three processes whose pairs agree within each but sit 2 points apart: a pooled pair bootstrap is
+    # narrow around the middle one; resampling the processes too covers each process's own median
+    runs = [list(c + rng.normal(0, 0.003, size=40)) for c in (0.88, 0.90, 0.92)]
+    med, lo, hi = throughput.hierarchical_median(runs)
+    _, plo, phi = throughput.bootstrap_median([x for r in runs for x in r])
+    assert lo < 0.885 and hi > 0.915 and lo <= med <= hi
+    assert phi - plo < (hi - lo) / 2
+    # one process: its pairs' own CI
+    one = throughput.hierarchical_median(runs[:1])
+    assert one[1] == pytest.approx(throughput.bootstrap_median(runs[0])[1], abs=0.002)
+
+
+def test_repeats_pool_fresh_processes_into_one_row(throughput, tmp_path):
+    out = tmp_path / "out.json"
+    assert throughput.main(["--envs", "cartpole", "--k", "1", "--pairs", "3", "--repeats", "2", "--no-acting",
+                            "--json", str(out), "--cpu", "-1"]) == 0
+    (row,) = json.loads(out.read_text())["training"]
+    assert row["repeats"] == 2 and row["pairs"] == 6 and len(row["ratios"]) == 6 and len(row["runs"]) == 2
+    # two fresh processes do not give the very same CPU times; the pooled median is the pairs' median
+    assert row["runs"][0]["ratio"] != row["runs"][1]["ratio"]
+    assert row["ratio"] == pytest.approx(float(np.median(row["ratios"])))
+    assert row["ci_low"] <= row["ratio"] <= row["ci_high"]
