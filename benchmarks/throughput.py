@@ -202,7 +202,7 @@ def repeated_training_row(env: str, k: int, pairs: int, args, log) -> dict:
             cmd = [sys.executable, "-u", os.path.abspath(__file__), "--envs", env, f"--k={k}", "--pairs", str(pairs),
                    "--lockstep", str(args.lockstep), "--no-acting", "--json", str(out)]
             cmd += ["--chunk", str(args.chunk)] if args.chunk else []
-            cmd += [f"--cpu={args.cpu}"] if args.cpu is not None else []
+            cmd += ["--cpu", str(args.cpu)] if args.cpu is not None else []
             subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)  # (its pairs are logged to stderr)
             rows.append(json.loads(out.read_text())["training"][0])
         log(f"{env} K={k} run {r + 1}/{args.repeats}: ratio {rows[-1]['ratio']:.3f} "
@@ -502,8 +502,11 @@ def main(argv: list[str] | None = None) -> int:
     for env in [] if args.no_training else envs:
         chunk = args.chunk
         for k in ([SB3_DEFAULT] if args.sb3_default else []) + ks:
-            results["training"].append(training_pairs(env, k, pairs_for(env), chunk, log, args.lockstep)
-                                       if args.repeats == 1 else repeated_training_row(env, k, pairs_for(env), args, log))
+            if args.repeats == 1:
+                row = training_pairs(env, k, pairs_for(env), chunk, log, args.lockstep)
+            else:
+                row = repeated_training_row(env, k, pairs_for(env), args, log)
+            results["training"].append(row)
     for env in [] if args.no_acting else [e for e in envs if e in ("cartpole", "hopper", "lunarlander")]:
         for batch in (1, 1024):
             for k in ks:
@@ -511,9 +514,10 @@ def main(argv: list[str] | None = None) -> int:
                                                       0.05, log))
     results["host"]["load_end"] = load()
 
+    pooled = f" (pairs of {args.repeats} processes pooled; the CI resamples processes, then pairs)" \
+        if args.repeats > 1 else ""
     print(f"\ntraining throughput: env steps per CPU second; ratio = plain CPU time / MULTIPOLAR CPU time for the "
-          f"same steps,\nmedian over the interleaved pairs with its 95 % bootstrap CI"
-          f"{f' (pairs of {args.repeats} processes pooled; the CI resamples processes, then pairs)' if args.repeats > 1 else ''} "
+          f"same steps,\nmedian over the interleaved pairs with its 95 % bootstrap CI{pooled} "
           f"(load average {results['host']['load_start']:.1f} -> {results['host']['load_end']:.1f}, "
           f"{os.cpu_count()} CPUs)\n{results['host']['cpu']}; NumPy {results['host']['numpy']}, tanh SIMD "
           f"{'yes' if results['host']['numpy_simd_tanh'] else 'no'}; torch {results['host']['torch']}")

@@ -41,6 +41,17 @@ def test_attention_weights_are_a_distribution_over_k_plus_one(rng):
         assert th.allclose(head(x), expected, atol=1e-6)
 
 
+def test_sac_a2t_head_backpropagates_through_its_pre_squash_clip(rng):
+    # the clip works in place on the mixture (its sum's backward does not read it): gradients reach both
+    # networks' last layers, also where the mixture lies beyond the clip's limit
+    head = A2THead(8, 5, 3, pre_tanh=True)
+    hs, a, x = latent(rng, 32, 8, 5, 3)
+    out = head(((x[0][0], x[0][1]), a.clamp(-1, 1) * 1.5))
+    assert th.all(out.abs() <= float(np.arctanh(PRE_TANH_LIMIT)) + 1e-5)
+    out.sum().backward()
+    assert head.base.weight.grad.abs().sum() > 0 and head.attention.weight.grad.abs().sum() > 0
+
+
 def test_initial_attention_is_uniform(rng):
     head = A2THead(16, 4, 2)
     hs, _, _ = latent(rng, 10, 16, 4, 2)

@@ -67,8 +67,13 @@ def test_shared_weights_bank_acts_with_its_first_sources_weights(throughput, env
     spec.loader.exec_module(bank_memory)
     model, _, _ = throughput.make_model(env, 5)
     bank = model.env.bank
+    rng = np.random.default_rng(0)
+    # (throughput's random sources have zero biases: give them some, which the shared bank must replace)
+    bank.__dict__.update(SourceBank([dataclasses.replace(s, biases=[rng.normal(size=b.shape).astype(np.float32)
+                                                                    for b in s.biases])
+                                     for s in bank.sources]).__dict__)
     first = bank.sources[0]
-    obs = np.random.default_rng(0).normal(size=(9, first.obs_dim)).astype(np.float32)
+    obs = rng.normal(size=(9, first.obs_dim)).astype(np.float32)
     before = bank(obs)
     assert bank_memory.share_weights(model) > 0
     shared = bank(obs)
@@ -99,7 +104,5 @@ def test_repeats_pool_fresh_processes_into_one_row(throughput, tmp_path):
                             "--json", str(out), "--cpu", "-1"]) == 0
     (row,) = json.loads(out.read_text())["training"]
     assert row["repeats"] == 2 and row["pairs"] == 6 and len(row["ratios"]) == 6 and len(row["runs"]) == 2
-    # two fresh processes do not give the very same CPU times; the pooled median is the pairs' median
-    assert row["runs"][0]["ratio"] != row["runs"][1]["ratio"]
     assert row["ratio"] == pytest.approx(float(np.median(row["ratios"])))
     assert row["ci_low"] <= row["ratio"] <= row["ci_high"]

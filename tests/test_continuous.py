@@ -8,7 +8,7 @@ import torch as th
 
 from multipolar_cli.training.config import resolve
 from multipolar_cli.envs import get_family
-from multipolar_cli.training.heads import PRE_TANH_LIMIT, MultipolarHead
+from multipolar_cli.training.heads import PRE_TANH_LIMIT, MultipolarHead, to_pre_tanh_
 from multipolar_cli.zoo.sources import SourceBank
 from multipolar_cli.training.jobs import (
     build_model,
@@ -169,8 +169,6 @@ def test_sac_actor_rescales_source_actions_from_the_bounds_or_not_at_all(rng, lo
 
 
 def test_pre_tanh_clip_is_exact_and_passes_the_gradient_straight_through():
-    from multipolar_cli.training.heads import to_pre_tanh_
-
     a = th.tensor([[[-1.5, 0.3, 0.99, 0.5]], [[2.0, -0.2, 0.1, -0.99]]])  # (N=2, K=1, D=4)
     theta = th.tensor([[1.0, 2.0, 1.0, 1.9]], requires_grad=True)
     f_agg = (theta * a).mean(dim=1)

@@ -62,20 +62,28 @@ def test_bank_matches_each_source_alone_with_its_own_statistics(rng, output):
         np.testing.assert_allclose(a[:, k], numpy_reference(actor, obs), atol=1e-5)
 
 
-@pytest.mark.parametrize("norm", [True, False])
-def test_bank_gives_the_same_actions_at_every_batch_size_with_tiled_or_broadcast_biases(rng, monkeypatch, norm):
+@pytest.mark.parametrize("output", ["argmax", "clip", "tanh"])
+@pytest.mark.parametrize("norm,hidden", [(True, (8, 8)), (False, (8, 8)), (False, ())])
+def test_bank_gives_the_same_actions_at_every_batch_size_with_tiled_or_broadcast_biases(rng, monkeypatch, output,
+                                                                                      norm, hidden):
     import multipolar_cli.zoo.sources as sources
 
-    actors = [random_actor(rng, output="argmax", hidden=(8, 8), norm=norm) for _ in range(6)]
+    actors = [random_actor(rng, output=output, hidden=hidden, norm=norm) for _ in range(6)]
     obs = rng.normal(size=(40, 4)) * 4
     tiled = SourceBank(actors)
-    for n in (1, 9, 40, 9):  # (9 twice: from its cached tiles)
-        np.testing.assert_array_equal(tiled(obs[:n]), np.stack([numpy_reference(a, obs[:n]) for a in actors], 1))
+    sizes = (0, 1, 9, 40, 9)  # (9 twice: from its cached tiles)
+    a = [tiled(obs[:n]) for n in sizes]
     assert {9, 40} <= set(tiled._single._tiles)
     monkeypatch.setattr(sources, "TILED_FLOATS", 0)  # past the budget: the broadcast biases, the same sums
     broadcast = SourceBank(actors)
-    np.testing.assert_array_equal(broadcast(obs), tiled(obs))
-    assert set(broadcast._single._tiles) == {1}
+    for n, a_n in zip(sizes, a):
+        assert a_n.shape == (n, 6, 2)
+        np.testing.assert_array_equal(a_n, broadcast(obs[:n]))  # bitwise
+        if n:
+            np.testing.assert_allclose(a_n, np.stack([numpy_reference(s, obs[:n]) for s in actors], 1), atol=1e-5)
+    assert not {9, 40} & set(broadcast._single._tiles)
+    with pytest.raises(ValueError):  # the tiles are copies: a bias cannot change under them
+        tiled._single.biases[-1] += 1
 
 
 def test_each_source_uses_its_own_normalisation(rng):

@@ -114,7 +114,8 @@ def normalize_obs(obs: np.ndarray, mean: np.ndarray, std: np.ndarray, clip: floa
     return np.clip(z, -clip, clip, out=np.empty(z.shape, np.float32))
 
 
-# the most bias values a stack keeps tiled to batch sizes it has seen (8 MiB)
+# the most bias values a stack keeps tiled to batch sizes it has seen (8 MiB; CartPole K = 64 at 8 envs,
+# with the 9-16 rows of steps that end episodes, holds ~3.6 MiB)
 TILED_FLOATS = 2**21
 
 
@@ -178,7 +179,10 @@ class _StackedMLP:
         return h
 
     def reset_tiles(self) -> None:
-        """Forget the tiled biases (after the weights or biases are replaced)."""
+        """Forget the tiled biases (after `biases` or `b1_joint` are replaced; they are read-only, as the
+        tiles are copies of them)."""
+        for b in (*self.biases, self.b1_joint):
+            b.flags.writeable = False
         # at N = 1 a bias is its own tile; without statistics layer 1 adds its joint bias (N, G*H)
         self._tiles: dict[int, list[np.ndarray]] = {1: [self.biases[0] if self.normalized else self.b1_joint,
                                                         *self.biases[1:]]}
@@ -188,7 +192,7 @@ class _StackedMLP:
         """Each layer's biases repeated to the batch: (G, n, out), or (n, G*H) for the joint layer 1.
         Adding a broadcast bias runs NumPy's inner loop over many short rows; adding a tile is one pass
         over contiguous memory, the same sums (at K = 64, N = 8: 4-8 us less a layer). Cached per batch
-        size, TILED_FLOATS in all; past that, the broadcast biases."""
+        size, TILED_FLOATS in all per stack; past that, the broadcast biases."""
         tiles = self._tiles.get(n)
         if tiles is None:
             size = n * sum(b.size for b in self.biases)
@@ -217,7 +221,7 @@ class _StackedMLP:
             h += biases[l]
         if h.ndim == 2:  # (a single layer)
             h = h.reshape(n, self.n, self.hidden0).transpose(1, 0, 2)
-        if self.output == "argmax":  # one-hot, built directly in (N, G, D) order (take: 7x eye[idx] here)
+        if self.output == "argmax":  # one-hot in (N, G, D) order; take() is 7x faster than eye[idx] on this view
             return self.eye.take(h.argmax(-1).T, axis=0)
         if self.output == "clip":
             h = np.clip(h, self.low, self.high, out=h)
