@@ -9,7 +9,8 @@ rollout/replay buffer, and each update's parts). Each timed call is measured in 
 thread (`thread_time_ns`: on a loaded host wall time mostly measures waiting for a CPU); the
 figure per vectorised env step is the calls' total over the steps. Parts nest (indented rows are
 inside `policy.forward` and `policy.evaluate_actions`; `env.bank` is inside `env.SourceActions`,
-which holds `env.DummyVecEnv`). A timer costs ~0.6 us of CPU a call, so the table is for
+which holds `env.DummyVecEnv`). The process pins itself to one CPU at start-up, as `throughput.py`
+does (`--cpu`). A timer costs ~0.6 us of CPU a call, so the table is for
 attribution; `throughput.py` gives the ratios.
 """
 
@@ -21,9 +22,13 @@ import sys
 import time
 from collections import defaultdict
 
-import torch as th
-
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from pinning import pin_to_one_cpu  # noqa: E402
+
+if __name__ == "__main__":
+    pin_to_one_cpu(sys.argv)  # as throughput.py: before NumPy and torch start their threads
+
+import torch as th  # noqa: E402
 from throughput import make_model  # noqa: E402
 
 from multipolar_cli.training.runner import set_threads  # noqa: E402
@@ -90,6 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--env", default="cartpole")
     ap.add_argument("--k", type=int, default=4)
     ap.add_argument("--steps", type=int, default=None, help="env steps per model (default: 8 chunks, at least 8,192)")
+    ap.add_argument("--cpu", type=int, default=None, help="as throughput.py's (applied at start-up)")
     args = ap.parse_args(argv)
     set_threads(1)
     # tensor.backward is a class attribute: one wrapper, attributed to the model whose chunk runs
