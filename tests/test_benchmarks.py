@@ -58,8 +58,6 @@ def test_lockstep_trains_both_models_in_turns(throughput, env):
 def test_shared_weights_bank_acts_with_its_first_sources_weights(throughput, env):
     import dataclasses
 
-    import numpy as np
-
     from multipolar_cli.zoo.sources import SourceBank
 
     spec = importlib.util.spec_from_file_location("bank_memory", ROOT / "benchmarks" / "bank_memory.py")

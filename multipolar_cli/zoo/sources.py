@@ -186,41 +186,36 @@ class _StackedMLP:
         # at N = 1 a bias is its own tile; without statistics layer 1 adds its joint bias (N, G*H)
         self._tiles: dict[int, list[np.ndarray]] = {1: [self.biases[0] if self.normalized else self.b1_joint,
                                                         *self.biases[1:]]}
-        self._tiled_floats = 0
 
-    def _biases_for(self, n: int) -> list[np.ndarray]:
-        """Each layer's biases repeated to the batch: (G, n, out), or (n, G*H) for the joint layer 1.
+    def _tile(self, n: int) -> list[np.ndarray]:
+        """Each layer's biases repeated to a batch of n: (G, n, out), or (n, G*H) for the joint layer 1.
         Adding a broadcast bias runs NumPy's inner loop over many short rows; adding a tile is one pass
         over contiguous memory, the same sums (at K = 64, N = 8: 4-8 us less a layer). Cached per batch
         size, TILED_FLOATS in all per stack; past that, the broadcast biases."""
-        tiles = self._tiles.get(n)
-        if tiles is None:
-            size = n * sum(b.size for b in self.biases)
-            if self._tiled_floats + size > TILED_FLOATS:
-                return self._tiles[1]
-            tiles = [np.ascontiguousarray(np.broadcast_to(b, (self.n, n, b.shape[2]) if b.ndim == 3 else (n, b.size)))
-                     for b in self._tiles[1]]
-            self._tiles[n] = tiles
-            self._tiled_floats += size
+        held = sum(b.size for m, tiles in self._tiles.items() if m != 1 for b in tiles)
+        if held + n * sum(b.size for b in self.biases) > TILED_FLOATS:
+            return self._tiles[1]
+        tiles = [np.ascontiguousarray(np.broadcast_to(b, (self.n, n, b.shape[2]) if b.ndim == 3 else (n, b.size)))
+                 for b in self._tiles[1]]
+        self._tiles[n] = tiles
         return tiles
+
+    def _stacked(self, h: np.ndarray) -> np.ndarray:
+        """The joint layer's (N, G*H) seen as (G, N, H) (a view); a stacked layer's (G, N, H) as it is."""
+        return h.reshape(len(h), self.n, h.shape[1] // self.n).transpose(1, 0, 2) if h.ndim == 2 else h
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         """(N, obs_dim) raw observations -> (N, G, D) actions."""
-        n = len(obs)
-        biases = self._tiles.get(n) or self._biases_for(n)
+        biases = self._tiles.get(len(obs)) or self._tile(len(obs))
         if self.normalized:  # each source sees the observation normalised with its own statistics
             h = np.matmul(normalize_obs(obs[None], self.mean, self.std, self.clip), self.weights[0])
-        else:  # one GEMM for all G sources: (N, G*H)
+        else:  # one GEMM for all G sources: (N, G*H), activated while contiguous
             h = obs.astype(np.float32, copy=False) @ self.w1_joint
         h += biases[0]
         for l in range(1, len(self.weights)):
-            h = self._activate(h)
-            if h.ndim == 2:  # the joint layer, activated while contiguous, seen as (G, N, H)
-                h = h.reshape(n, self.n, self.hidden0).transpose(1, 0, 2)
-            h = np.matmul(h, self.weights[l])
+            h = np.matmul(self._stacked(self._activate(h)), self.weights[l])
             h += biases[l]
-        if h.ndim == 2:  # (a single layer)
-            h = h.reshape(n, self.n, self.hidden0).transpose(1, 0, 2)
+        h = self._stacked(h)
         if self.output == "argmax":  # one-hot in (N, G, D) order; take() is 7x faster than eye[idx] on this view
             return self.eye.take(h.argmax(-1).T, axis=0)
         if self.output == "clip":
