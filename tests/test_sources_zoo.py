@@ -86,6 +86,23 @@ def test_bank_gives_the_same_actions_at_every_batch_size_with_tiled_or_broadcast
         tiled._single.biases[-1] += 1
 
 
+def test_squashed_sources_rescale_as_sb3s_unscale_action_bit_for_bit(rng):
+    """The bank rescales tanh in place, (t + 1) * (0.5 (high - low)) + low: the same numbers as SB3's
+    low + 0.5 (t + 1) (high - low), over bounds of very different widths."""
+    for _ in range(40):
+        d = int(rng.integers(1, 5))
+        low = (rng.normal(size=d) * 10 ** rng.uniform(-3, 3, size=d)).astype(np.float32)
+        high = (low + np.abs(rng.normal(size=d)) * 10 ** rng.uniform(-3, 3, size=d)).astype(np.float32)
+        actors = [SourceActor([rng.normal(size=(d, 4)).astype(np.float32) * 3], [rng.normal(size=d).astype(np.float32)],
+                              "relu", "tanh", action_low=low, action_high=high) for _ in range(3)]
+        obs = rng.normal(size=(int(rng.integers(1, 12)), 4)).astype(np.float32) * 3
+        wide = np.full(d, 1e30, np.float32)  # the same sources unsquashed: the bank's own pre-squash sums
+        pre = SourceBank([SourceActor(s.weights, s.biases, "relu", "clip", action_low=-wide, action_high=wide)
+                          for s in actors])(obs)
+        t = np.tanh(pre)
+        np.testing.assert_array_equal(SourceBank(actors)(obs), low + 0.5 * (t + 1.0) * (high - low))
+
+
 def test_each_source_uses_its_own_normalisation(rng):
     s1 = random_actor(rng)
     s2 = SourceActor(s1.weights, s1.biases, s1.activation, s1.output, obs_mean=s1.obs_mean + 5.0, obs_var=s1.obs_var * 9)

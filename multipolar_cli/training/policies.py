@@ -67,12 +67,12 @@ def sources_obs_to_tensor(policy, observation) -> tuple[Any, bool]:
     dispatch), which costs SAC a share of every env step's `predict`."""
     if not (isinstance(observation, dict) and observation.keys() == {"obs", "sources"}):
         return BasePolicy.obs_to_tensor(policy, observation)
-    space = policy.observation_space
+    space, device = policy.observation_space, policy.device  # (SB3's `device` walks the modules: once)
     out, vectorized = {}, False
     for key in ("obs", "sources"):
         x = np.array(observation[key])
         vectorized = is_vectorized_box_observation(x, space[key]) or vectorized  # (raises on a wrong shape)
-        out[key] = th.as_tensor(x.reshape((-1, *space[key].shape)), device=policy.device)
+        out[key] = th.as_tensor(x.reshape((-1, *space[key].shape)), device=device)
     return out, vectorized
 
 

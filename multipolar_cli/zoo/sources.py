@@ -158,6 +158,7 @@ class _StackedMLP:
         if s0.output != "argmax":
             self.low = np.stack([s.action_low for s in sources]).astype(np.float32)[:, None, :]
             self.high = np.stack([s.action_high for s in sources]).astype(np.float32)[:, None, :]
+            self.half_range = 0.5 * (self.high - self.low)
 
     def _activate(self, h: np.ndarray) -> np.ndarray:
         """In place.
@@ -220,8 +221,12 @@ class _StackedMLP:
             return self.eye.take(h.argmax(-1).T, axis=0)
         if self.output == "clip":
             h = np.clip(h, self.low, self.high, out=h)
-        else:  # SAC: tanh squashing, then SB3's unscale_action to the env's bounds
-            h = self.low + 0.5 * (np.tanh(h, out=h) + 1.0) * (self.high - self.low)
+        else:  # SAC: tanh squashing, then SB3's unscale_action low + 0.5 (t + 1) (high - low), in place:
+            # the factor 0.5 moves exactly from one operand to the other, so these are its numbers
+            np.tanh(h, out=h)
+            h += 1.0
+            h *= self.half_range
+            h += self.low
         return np.ascontiguousarray(h.transpose(1, 0, 2))
 
 
