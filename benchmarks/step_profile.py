@@ -3,15 +3,18 @@
     .venv/bin/python benchmarks/step_profile.py --env cartpole --k 4
     .venv/bin/python benchmarks/step_profile.py --env lunarlander --k 4 --steps 3000
 
-Both models train side by side (chunks alternate); timers wrap the per-step path (the envs, the
+Both models train in lockstep, as in `throughput.py` (two threads handing a baton to each other
+every `--lockstep` env or optimizer steps, so both meet the host's speed of the same few
+milliseconds; `--lockstep 0` alternates whole chunks). Timers wrap the per-step path (the envs, the
 source bank, the observation's conversion to tensors, the policy's forward and its parts, the
-rollout/replay buffer, and each update's parts). Each timed call is measured in CPU time of this
-thread (`thread_time_ns`: on a loaded host wall time mostly measures waiting for a CPU); the
+rollout/replay buffer, and each update's parts). Each timed call is measured in CPU time of its own
+thread (`thread_time_ns`: time spent waiting, for a CPU or for the baton, does not count); the
 figure per vectorised env step is the calls' total over the steps. Parts nest (indented rows are
 inside `policy.forward` and `policy.evaluate_actions`; `env.bank` is inside `env.SourceActions`,
 which holds `env.DummyVecEnv`). The process pins itself to one CPU at start-up, as `throughput.py`
-does (`--cpu`). A timer costs ~0.6 us of CPU a call, so the table is for
-attribution; `throughput.py` gives the ratios.
+does (`--cpu`). A timer costs ~0.6 us of CPU a call, and the hand-overs' own CPU lands in both
+models' collect, update and optimizer rows alike, so the table is for attribution; `throughput.py`
+gives the ratios.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from __future__ import annotations
 import argparse
 import gc
 import sys
+import threading
 import time
 from collections import defaultdict
 
@@ -29,32 +33,41 @@ if __name__ == "__main__":
     pin_to_one_cpu(sys.argv)  # as throughput.py: before NumPy and torch start their threads
 
 import torch as th  # noqa: E402
-from throughput import make_model  # noqa: E402
+from throughput import LOCKSTEP, Lockstep, make_model  # noqa: E402
 
 from multipolar_cli.training.runner import set_threads  # noqa: E402
 
 CALLS: dict[tuple[str, str], list[int]] = defaultdict(list)
-CURRENT = {"tag": ""}
+CURRENT = threading.local()  # .tag: the model whose training loop runs in this thread
 
 
-def timed(name: str, fn):
+def timed(name: str, fn, tag: str | None = None):
+    """`fn` timed under `name`, for the model `tag` (None: the model of the calling thread)."""
     def wrapper(*args, **kwargs):
         t0 = time.thread_time_ns()
         try:
             return fn(*args, **kwargs)
         finally:
-            CALLS[(CURRENT["tag"], name)].append(time.thread_time_ns() - t0)
+            CALLS[(tag or getattr(CURRENT, "tag", ""), name)].append(time.thread_time_ns() - t0)
 
     return wrapper
 
 
-def patch(obj, attr: str, name: str) -> None:
-    setattr(obj, attr, timed(name, getattr(obj, attr)))
+def tagged(tag: str, fn):
+    """`fn` run with this thread's model set to `tag` (a model's collect and update)."""
+    def wrapper(*args, **kwargs):
+        CURRENT.tag = tag
+        return fn(*args, **kwargs)
+
+    return wrapper
 
 
-def instrument(model) -> None:
+def instrument(model, tag: str) -> None:
     """Timers on one model's per-step path (instance attributes: the other model is untouched)."""
     from multipolar_cli.training.wrappers import SourceActions
+
+    def patch(obj, attr: str, name: str) -> None:
+        setattr(obj, attr, timed(name, getattr(obj, attr), tag))
 
     venv = model.env
     while True:  # every wrapper's step_wait: VecNormalize, SourceActions, the raw DummyVecEnv
@@ -67,6 +80,8 @@ def instrument(model) -> None:
     p = model.policy
     patch(model, "collect_rollouts", "collect (all)")
     patch(model, "train", "update (all)")
+    for attr in ("collect_rollouts", "train"):  # for the shared timers below (backward, obs_as_tensor)
+        setattr(model, attr, tagged(tag, getattr(model, attr)))
     if hasattr(model, "rollout_buffer"):  # PPO
         patch(p, "forward", "policy.forward")
         patch(p, "extract_features", "  extract_features")
@@ -96,6 +111,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--k", type=int, default=4)
     ap.add_argument("--steps", type=int, default=None, help="env steps per model (default: 8 chunks, at least 8,192)")
     ap.add_argument("--cpu", type=int, default=None, help="as throughput.py's (applied at start-up)")
+    ap.add_argument("--lockstep", type=int, default=LOCKSTEP, metavar="N",
+                    help="hand over every N env/optimizer steps, as throughput.py's (0: alternate whole chunks)")
     args = ap.parse_args(argv)
     set_threads(1)
     # tensor.backward is a class attribute: one wrapper, attributed to the model whose chunk runs
@@ -108,15 +125,18 @@ def main(argv: list[str] | None = None) -> int:
     for tag, k in (("plain", 0), (f"K={args.k}", args.k)):
         models[tag], chunk, warm = make_model(args.env, k)
         models[tag].learn(warm, reset_num_timesteps=False)
-        instrument(models[tag])
+        instrument(models[tag], tag)
     steps = args.steps or max(8 * chunk, 8192)
     n_chunks = max(1, steps // chunk)
+    lock = Lockstep(models.values(), args.lockstep) if args.lockstep > 0 else None
     for i in range(n_chunks):
-        for tag in (list(models) if i % 2 == 0 else list(models)[::-1]):
-            CURRENT["tag"] = tag
+        order = list(models) if i % 2 == 0 else list(models)[::-1]
+        if lock:
+            lock.run(models[order[0]], chunk)
+            continue
+        for tag in order:
             gc.collect()
             models[tag].learn(chunk, reset_num_timesteps=False)
-    CURRENT["tag"] = ""
     tags = list(models)
     n_envs = models[tags[0]].n_envs
     vec_steps = n_chunks * chunk / n_envs
