@@ -161,6 +161,18 @@ def test_cli_export_writes_the_graph_with_its_metadata(runs, tmp_path):
     assert [f.name for f in tmp_path.joinpath("deploy").iterdir()] == ["policy.onnx"]  # no temp file left
 
 
+def test_cli_export_never_overwrites_a_file_that_is_not_an_earlier_export(runs, tmp_path):
+    run = Path(runs("cartpole-multipolar"))
+    policy = run / "policy.safetensors"
+    before = policy.read_bytes()
+    proc = run_cli("export", run, "-o", str(policy))
+    assert proc.returncode == 2 and "is not an .onnx file" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert policy.read_bytes() == before  # the run still holds its policy
+    out = tmp_path / "policy.onnx"
+    for _ in range(2):  # an earlier export is replaced
+        assert run_cli("export", run, "-o", str(out)).returncode == 0 and onnx.load(str(out)).graph.input
+
+
 def test_export_of_a_run_whose_source_changed_is_refused(runs, zoo, tmp_path):
     run = runs("cartpole-multipolar")
     changed = tmp_path / "zoo"

@@ -68,6 +68,10 @@ def export(
     Example: multipolar export runs/quickstart/cartpole-multipolar-k4-i8-s1-* -o policy.onnx
     """
     from multipolar_cli.deploy.onnx_export import describe, export as export_run
+    from multipolar_cli.errors import UserError
 
+    # replacing an earlier export is fine; any other file may be an input (the run's own policy)
+    if output.exists() and not output.is_dir() and output.suffix.lower() != ".onnx":
+        raise UserError(f"-o {output} exists and is not an .onnx file: export replaces only an earlier export")
     path = export_run(run_dir, output, zoo)
     print(f"wrote {path}: {describe(path)}")
