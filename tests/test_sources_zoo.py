@@ -103,6 +103,24 @@ def test_squashed_sources_rescale_as_sb3s_unscale_action_bit_for_bit(rng):
         np.testing.assert_array_equal(SourceBank(actors)(obs), low + 0.5 * (t + 1.0) * (high - low))
 
 
+@pytest.mark.parametrize("change,message", [
+    (lambda a: a.weights.__setitem__(0, a.weights[0].astype(np.float64) * 1e300), "finite in float32"),
+    (lambda a: a.biases.__setitem__(0, a.biases[0] > 0), "floating-point arrays"),
+    (lambda a: a.weights.__setitem__(1, np.ones(a.weights[1].shape, np.int64)), "floating-point arrays"),
+    (lambda a: setattr(a, "obs_clip", 1e308), "obs_clip must be finite in float32"),
+])
+def test_sources_the_float32_bank_could_not_compute_are_refused(rng, change, message):
+    """The bank computes in float32: a float64 weight of 1e300, or inputs clipped at 1e308, would act as
+    inf there; bool and integer arrays are not weights."""
+    actor = random_actor(rng)
+    change(actor)
+    with pytest.raises(ValueError, match=message):
+        actor.__post_init__()
+    float16 = random_actor(rng)  # a float type float32 holds exactly is fine
+    float16.weights[0] = float16.weights[0].astype(np.float16)
+    float16.__post_init__()
+
+
 def test_each_source_uses_its_own_normalisation(rng):
     s1 = random_actor(rng)
     s2 = SourceActor(s1.weights, s1.biases, s1.activation, s1.output, obs_mean=s1.obs_mean + 5.0, obs_var=s1.obs_var * 9)
