@@ -140,14 +140,60 @@ def _learn(model: BaseAlgorithm, timesteps: int, report: ProgressFn, extra: Sequ
         model.learn(total_timesteps=timesteps, callback=[episodes, Progress(report, episodes), FiniteWeights(),
                                                          *extra])
     except Diverged as e:
-        raise UserError(f"{e} (status failed; try a smaller learning_rate)") from None
-    except (ValueError, RuntimeError) as e:
+        raise UserError(f"{e}{_why_nonfinite(model)} (status failed)") from None
+    except (ValueError, RuntimeError, AssertionError) as e:
+        first = str(e).splitlines()[0][:80] if str(e) else type(e).__name__
         bad = nonfinite_parameters(model.policy)
-        if not bad:
-            raise
-        raise UserError(f"diverged after {model.num_timesteps:,} steps: NaN or infinite weights in {bad[0]} "
-                        f"({str(e).splitlines()[0][:80]}; status failed; try a smaller learning_rate)") from None
+        if bad:
+            raise UserError(f"diverged after {model.num_timesteps:,} steps: NaN or infinite weights in {bad[0]} "
+                            f"({first}){_why_nonfinite(model)} (status failed)") from None
+        if not _finite_observations(model, "sources"):
+            raise UserError(f"a source gave NaN or infinite actions after {model.num_timesteps:,} steps: its weights "
+                            f"or statistics overflow float32 on these observations (status failed)") from None
+        if not _finite_observations(model):
+            raise UserError(f"the environment gave NaN or infinite observations after {model.num_timesteps:,} steps: "
+                            f"its parameters take the simulation out of range (status failed)") from None
+        if isinstance(e, AssertionError) and _raised_in_env(e):  # e.g. Box2D refusing a degenerate body
+            raise UserError(f"the environment failed after {model.num_timesteps:,} steps: {first} (its parameters "
+                            f"may be out of the simulator's range; status failed)") from None
+        raise
     return episodes
+
+
+def _finite_observations(model: BaseAlgorithm, key: str = "obs") -> bool:
+    """Whether the observations the model saw last (raw, before any normalisation) and those in its
+    rollout/replay buffer are finite numbers (an episode that blew up may have been reset since);
+    key="sources": the same for the sources' actions A_t of a transfer run."""
+    env = model.get_env()
+    seen = [getattr(env, "old_obs", None) if env is not None else None,  # VecNormalize keeps the raw ones
+            getattr(model, "_last_obs", None)]
+    for buffer in (getattr(model, "rollout_buffer", None), getattr(model, "replay_buffer", None)):
+        seen.append(getattr(buffer, "observations", None))
+    for obs in seen:
+        if isinstance(obs, dict):  # {"obs": s_t, "sources": A_t}
+            obs = obs.get(key)
+        elif key != "obs":
+            continue
+        if obs is not None and not np.all(np.isfinite(obs)):
+            return False
+    return True
+
+
+def _why_nonfinite(model: BaseAlgorithm) -> str:
+    """What else was NaN or infinite when the weights were: which came first cannot be told afterwards
+    (NaN weights give NaN actions, which give the env NaN states, which the sources then read)."""
+    if not _finite_observations(model):
+        return "; the environment had given NaN or infinite observations too (its parameters may take the simulation out of range)"
+    if not _finite_observations(model, "sources"):
+        return "; the sources had given NaN or infinite actions too (a source's weights or statistics may overflow float32)"
+    return "; try a smaller learning_rate"
+
+
+def _raised_in_env(e: BaseException) -> bool:
+    import traceback
+
+    return any(("/envs/" in f.filename and "multipolar_cli" in f.filename) or "Box2D" in f.filename
+               or "gymnasium" in f.filename for f in traceback.extract_tb(e.__traceback__))
 
 
 # ----------------------------------------------------------------------------------------------
