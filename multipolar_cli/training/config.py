@@ -159,6 +159,48 @@ def _numbers(value: Any) -> Any:
     return value
 
 
+MAX_YAML_DEPTH = 64  # a hyperparameter file needs 2 or 3 levels
+
+
+class _Refused(yaml.YAMLError):
+    """Valid YAML that config input may not use; its message follows "config file X" or "value"."""
+
+
+class _ConfigLoader(yaml.SafeLoader):
+    """yaml.safe_load without anchors and aliases, and with nesting bounded. Aliases share nodes, but
+    `_numbers` copies them, so a few hundred bytes of them expand to billions of values; composing
+    recurses, so deep nesting would end in a RecursionError."""
+
+    _depth = 0
+
+    def compose_node(self, parent, index):
+        event = self.peek_event()
+        where = f"line {event.start_mark.line + 1}"
+        if event.anchor is not None:  # an alias event has the anchor it refers to
+            what = "alias (*" if isinstance(event, yaml.AliasEvent) else "anchor (&"
+            raise _Refused(f"uses a YAML {what}{event.anchor}, {where}): anchors and aliases are not supported")
+        if self._depth >= MAX_YAML_DEPTH:
+            raise _Refused(f"nests deeper than {MAX_YAML_DEPTH} levels ({where})")
+        self._depth += 1
+        try:
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+    def construct_yaml_int(self, node):
+        try:
+            return super().construct_yaml_int(node)
+        except ValueError:  # past Python's limit on the digits int(str) reads (4300)
+            raise _Refused(f"has an integer with too many digits (line {node.start_mark.line + 1})") from None
+
+
+_ConfigLoader.add_constructor("tag:yaml.org,2002:int", _ConfigLoader.construct_yaml_int)
+
+
+def _safe_load(text: str) -> Any:
+    return yaml.load(text, Loader=_ConfigLoader)  # noqa: S506 - a SafeLoader subclass
+
+
 def parse_set(items: Sequence[str]) -> dict[str, Any]:
     """`key=value` pairs; values are read as YAML scalars/lists (`net_arch=[32,32]`, `gamma=0.95`, `1e-3`)."""
     out: dict[str, Any] = {}
@@ -167,7 +209,9 @@ def parse_set(items: Sequence[str]) -> dict[str, Any]:
             raise UserError(f"invalid --set {item!r}: expected key=value")
         key, value = item.split("=", 1)
         try:
-            out[key.strip()] = _numbers(yaml.safe_load(value))
+            out[key.strip()] = _numbers(_safe_load(value))
+        except _Refused as e:
+            raise UserError(f"invalid --set {item!r}: value {e}") from None
         except yaml.YAMLError:
             raise UserError(f"invalid --set {item!r}: value is not valid YAML") from None
     return out
@@ -183,9 +227,11 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
     if path.stat().st_size > MAX_CONFIG_BYTES:
         raise UserError(f"config file {path} is larger than {MAX_CONFIG_BYTES >> 20} MB: not a hyperparameter file")
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+        data = _safe_load(path.read_text(encoding="utf-8"))
     except UnicodeDecodeError:
         raise UserError(f"config file {path} is not UTF-8 text") from None
+    except _Refused as e:
+        raise UserError(f"config file {path} {e}") from None
     except yaml.YAMLError as e:
         raise UserError(f"config file {path} is not valid YAML: {str(e).splitlines()[0]}") from None
     if data is None:
