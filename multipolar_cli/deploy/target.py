@@ -12,6 +12,8 @@ and must match the content hashes recorded at training time.
 from __future__ import annotations
 
 import json
+import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,11 +28,11 @@ from stable_baselines3.sac.policies import Actor, SACPolicy
 from multipolar_cli.training.config import ACTIVATIONS, resolve
 from multipolar_cli.envs import DEFAULT_PHYSICS, EnvFamily, get_family
 from multipolar_cli.errors import UserError
-from multipolar_cli.training.heads import PRE_TANH_LIMIT, MultipolarHead
+from multipolar_cli.training.heads import ALL_METHODS, PRE_TANH_LIMIT, MultipolarHead
 from multipolar_cli.training.policies import MultipolarPolicy, MultipolarSACPolicy
 from multipolar_cli.zoo.sources import SourceActions, SourceBank, normalize_obs
 from multipolar_cli.zoo.refs import rebuild
-from multipolar_cli.zoo.store import Zoo, tensors_hash
+from multipolar_cli.zoo.store import ID_PATTERN, Zoo, tensors_hash
 
 
 @dataclass
@@ -173,8 +175,9 @@ def load_target(run_dir: str | Path, zoo: str | Path | None = None) -> Target:
     if not isinstance(meta, dict) or meta.get("format") != "multipolar.target":
         raise UserError(f"{path} is not a multipolar target policy")
     if meta.get("format_version") != 2:
-        raise UserError(f"{path} is a target policy of format {meta.get('format_version')} (multipolar 0.1), "
+        raise UserError(f"{path} is a target policy of format {meta.get('format_version')!r:.40} (multipolar 0.1), "
                         f"whose content is not hashed: `multipolar upgrade` re-hashes runs you trust")
+    _check_meta(meta, path, zoo)  # before hashing: json.dumps recurses on nesting too
     if tensors_hash(tensors, meta) != meta.get("content_hash"):
         raise UserError(f"{path}: content hash mismatch, the file was changed or is corrupt")
     bad = [k for k, t in tensors.items() if not bool(th.isfinite(t).all())]
@@ -182,9 +185,89 @@ def load_target(run_dir: str | Path, zoo: str | Path | None = None) -> Target:
         raise UserError(f"{path}: {bad[0]} holds NaN or infinite values")
     try:
         return _build(meta, tensors, zoo)
-    except (KeyError, TypeError, ValueError, RuntimeError) as e:  # a tampered or foreign file
+    except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as e:  # a tampered or foreign file
         raise UserError(f"{path} does not describe a loadable target ({type(e).__name__}: "
                         f"{str(e).splitlines()[0] if str(e) else ''})") from None
+
+
+MAX_META_DEPTH = 16  # a run's metadata nests a few levels (sources > record > provenance)
+
+
+def _depth(value: Any) -> int:
+    """How deeply lists and dicts nest in `value`, walked without recursion."""
+    deepest, stack = 0, [(value, 1)]
+    while stack:
+        v, d = stack.pop()
+        if isinstance(v, (list, dict)):
+            deepest = max(deepest, d)
+            if d <= MAX_META_DEPTH:  # deeper is refused anyway: stop walking
+                stack.extend((x, d + 1) for x in (v.values() if isinstance(v, dict) else v))
+    return deepest
+
+
+def _finite(v: Any) -> bool:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:  # an int beyond float's range
+        return False
+
+
+def _kind(v: Any) -> str:
+    return {dict: "an object", list: "a list", str: "a string", bool: "a boolean", type(None): "null"}.get(
+        type(v), f"{v!r:.24}")
+
+
+def _check_meta(meta: dict[str, Any], path: Path, zoo: str | Path | None) -> None:
+    """The structure of every field `_build` and `Target` read: the hash is not keyed, so an edited
+    and re-hashed file reaches here with any JSON in them."""
+    def bad(field: str, expected: str, v: Any) -> UserError:
+        return UserError(f"{path}: malformed metadata, {field} is {_kind(v)}, not {expected}")
+
+    def text(field: str, v: Any) -> None:
+        if not isinstance(v, str):
+            raise bad(field, "a string", v)
+        if not v.isprintable():  # these strings end up in one-line messages
+            raise UserError(f"{path}: malformed metadata, {field} holds control characters")
+
+    if _depth(meta) > MAX_META_DEPTH:
+        raise UserError(f"{path}: malformed metadata, nested more than {MAX_META_DEPTH} levels deep")
+    for field in ("env", "method"):
+        text(field, meta.get(field))
+    if meta["method"] not in ALL_METHODS:
+        raise UserError(f"{path}: malformed metadata, unknown method {meta['method'][:64]!r}")
+    if not isinstance(meta.get("hyperparameters"), dict):  # its values are checked by `resolve`
+        raise bad("hyperparameters", "an object", meta.get("hyperparameters"))
+    target = meta.get("target")
+    if not isinstance(target, dict):
+        raise bad("target", "an object", target)
+    if not isinstance(target.get("params"), dict):
+        raise bad("target.params", "an object", target.get("params"))
+    for k, v in target["params"].items():
+        if not _finite(v):
+            raise bad(f"target.params.{k[:64]}", "a finite number", v)
+    text("target.physics", target.get("physics", DEFAULT_PHYSICS))
+    norm = meta.get("obs_norm")
+    if norm is not None and not isinstance(norm, dict):
+        raise bad("obs_norm", "an object or null", norm)
+    for k in ("clip", "epsilon"):
+        if norm is not None and k in norm and not (_finite(norm[k]) and norm[k] > 0):
+            raise UserError(f"{path}: malformed metadata, obs_norm.{k} is not a positive finite number")
+    sources = meta.get("sources", [] if meta["method"] == "mlp" else None)
+    if not isinstance(sources, list):
+        raise bad("sources", "a list", sources)
+    for i, r in enumerate(sources):
+        if not isinstance(r, dict):
+            raise bad(f"sources[{i}]", "an object", r)
+        required = ("id", "content_hash") + (("pinned",) if r.get("kind", "zoo") != "zoo" else ())
+        for k in ("id", "content_hash", "ref", "pinned", "kind"):
+            if k in required or k in r:
+                text(f"sources[{i}].{k}", r.get(k))
+        if not re.match(ID_PATTERN, r["id"]):  # as every zoo entry and controller id
+            raise UserError(f"{path}: malformed metadata, sources[{i}].id {r['id'][:64]!r} is not a valid id")
+    if (meta["method"] != "mlp" and zoo is None) or "zoo" in meta:
+        text("zoo", meta.get("zoo"))
 
 
 def _build(meta: dict[str, Any], tensors: dict[str, th.Tensor], zoo: str | Path | None) -> Target:
@@ -195,6 +278,10 @@ def _build(meta: dict[str, Any], tensors: dict[str, th.Tensor], zoo: str | Path 
     env = family.make(meta["target"]["params"])
     obs_space, act_space = env.observation_space, env.action_space
     env.close()
+    mean, var = tensors.get("obs_norm.mean"), tensors.get("obs_norm.var")
+    if (mean is None) != (var is None) or mean is not None and not (
+            mean.shape == var.shape == obs_space.shape and bool((var >= 0).all())):
+        raise ValueError("obs_norm.mean and obs_norm.var are not the observation's statistics")
     if method != "mlp":
         sources = rebuild(meta["sources"], Zoo(zoo if zoo is not None else meta["zoo"]), family)
         bank = SourceBank([src.actor for src in sources])
@@ -211,8 +298,7 @@ def _build(meta: dict[str, Any], tensors: dict[str, th.Tensor], zoo: str | Path 
     policy.load_state_dict(state)
     policy.set_training_mode(False)
     norm = meta.get("obs_norm") or {}
-    mean = tensors.get("obs_norm.mean")
     return Target(family=family, config=meta, policy=policy, bank=bank,
                   obs_mean=None if mean is None else mean.numpy(),
-                  obs_var=None if mean is None else tensors["obs_norm.var"].numpy(),
+                  obs_var=None if var is None else var.numpy(),
                   obs_clip=norm.get("clip", 10.0), obs_epsilon=norm.get("epsilon", 1e-8))

@@ -180,6 +180,8 @@ def read_sb3_zip(path: str | Path) -> SB3Zip:
         data = json.loads(data_raw.decode("utf-8"))
     except (UnicodeDecodeError, ValueError):
         raise UserError(f"SB3 model {label}: its data member is not JSON") from None
+    except RecursionError:  # json's decoder recurses per level: '[' * 100000 fits in MAX_DATA_BYTES
+        raise UserError(f"SB3 model {label}: its data member nests JSON too deeply") from None
     if not isinstance(data, dict):
         raise UserError(f"SB3 model {label}: its data member is not a JSON object")
     version = None
