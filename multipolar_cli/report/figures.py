@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 import warnings
 from collections.abc import Iterable, Sequence
@@ -22,6 +21,7 @@ from multipolar_cli.report.runs import (
     group_key,
     group_order,
     label,
+    load_json,
 )
 
 if TYPE_CHECKING:
@@ -180,7 +180,7 @@ def read_theta(run_dir: str | Path) -> tuple[np.ndarray, np.ndarray, list[str]]:
     if path.stat().st_size > MAX_THETA_BYTES:
         raise UserError(f"{path}: larger than {MAX_THETA_BYTES >> 20} MB, not a theta_agg.json this tool wrote")
     try:
-        data = json.loads(path.read_bytes())
+        data = load_json(path.read_bytes())
         steps = np.asarray(data["timesteps"], dtype=np.float64)
         theta = np.asarray(data["theta_agg"], dtype=np.float64)
     except (ValueError, KeyError, TypeError) as e:
@@ -192,8 +192,8 @@ def read_theta(run_dir: str | Path) -> tuple[np.ndarray, np.ndarray, list[str]]:
         raise UserError(f"{path}: non-finite values or timesteps not increasing")
     ids = [f"source {i + 1}" for i in range(theta.shape[1])]
     try:
-        sources = json.loads((run_dir / "config.json").read_bytes()).get("sources") or []
-        named = [str(s["id"]) for s in sources]
+        sources = load_json((run_dir / "config.json").read_bytes()).get("sources") or []
+        named = [str(s["id"]) for s in sources if isinstance(s["id"], (str, int))]  # no str() of a deep list
         if len(named) == theta.shape[1]:
             ids = named
     except (OSError, ValueError, KeyError, TypeError, AttributeError):

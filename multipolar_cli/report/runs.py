@@ -31,6 +31,12 @@ METHOD_ORDER = ["mlp", "rpl", "a2t", "a2t-logits", "multipolar", "multipolar-fix
 PAPER_ENVS = {"cartpole": "CartPole", "acrobot": "Acrobot", "lunarlander": "LunarLander", "hopper": "Hopper",
               "ant": "Ant", "pendulum-swingup": "InvertedPendulumSwingup"}
 RUN_FILES = frozenset({"config.json", "status.json", "episodes.safetensors", "episodes.csv"})
+# what each run key read from a run's files must be: the report groups, sorts and counts by them
+_NAME, _TEXT, _COUNT = "a non-empty string", "a string", "a non-negative integer"
+_KEYS = {"name": _NAME, "env": _NAME, "method": _NAME, "k": _COUNT, "seed": _COUNT, "target": _COUNT,
+         "trained_steps": _COUNT, "budget": _COUNT, "csv_bytes": _COUNT, "config": _TEXT, "physics": _TEXT,
+         "design": _TEXT}
+_OPTIONAL = frozenset({"trained_steps", "budget", "csv_bytes", "config", "physics", "design"})  # older files lack them
 
 
 @dataclass
@@ -171,11 +177,20 @@ def load_runs(root: str | Path, skipped: list[Skipped] | None = None,
     return list(unique.values())
 
 
+def load_json(data: bytes | str) -> Any:
+    """json.loads, with nesting too deep to decode a ValueError like any other bad JSON (a damaged or
+    hostile file, not a RecursionError traceback)."""
+    try:
+        return json.loads(data)
+    except RecursionError:
+        raise ValueError("JSON nested too deeply") from None
+
+
 def _unfinished(path: str) -> Skipped:
     """A `<name>.partial-*` folder: a run still training, or one that failed (its status says which)."""
     try:
-        with open(os.path.join(path, "status.json")) as f:
-            status = json.load(f).get("status")
+        with open(os.path.join(path, "status.json"), "rb") as f:
+            status = load_json(f.read()).get("status")
     except (OSError, ValueError, AttributeError):
         status = None
     return Skipped(path, f"unfinished (status {status})" if isinstance(status, str) else "unfinished")
@@ -187,13 +202,14 @@ def _read_run(run_dir: str, files: frozenset[str] | set[str] | None = None) -> R
     if "status.json" not in files:
         raise _Skip("no status.json")
     try:
-        status = json.loads(_read_small(f"{run_dir}/status.json"))
+        status = load_json(_read_small(f"{run_dir}/status.json"))
     except ValueError as e:
         raise _Skip("status.json is not valid JSON", str(e)) from None
     state = status.get("status") if isinstance(status, dict) else None
     if state != "done":
+        error = status.get("error") if isinstance(status, dict) else None  # str() of a deep one would recurse
         raise _Skip(f"status {state}" if isinstance(state, str) else "status.json has no status",
-                    str(status.get("error", ""))[:200] if isinstance(status, dict) else "")
+                    error[:200] if isinstance(error, str) else "")
     if "config.json" not in files:
         raise _Skip("no config.json")
     n_episodes, steps = status.get("episodes"), status.get("timesteps")
@@ -213,7 +229,10 @@ def _read_run(run_dir: str, files: frozenset[str] | set[str] | None = None) -> R
     _check_count(scored, len(run.timesteps), n_episodes)
     if run.trained_steps != steps:
         raise _Skip("trained steps disagree with status.json", f"{scored}: {run.trained_steps}, status.json: {steps}")
-    if run.timesteps.size and run.timesteps[-1] > steps:  # in time order, as written
+    t = run.timesteps
+    if t.size and not (t[0] >= 0 and (t[1:] >= t[:-1]).all()):  # NaN fails every comparison
+        raise _Skip("episode timesteps negative, NaN or out of order", scored)
+    if t.size and t[-1] > steps:  # in time order, as written
         raise _Skip("episodes end after the trained steps", scored)
     if not math.isfinite(run.returns.sum()):  # a NaN or inf anywhere makes the sum one (one pass, no temporary)
         raise _Skip("non-finite episode returns", scored)
@@ -255,41 +274,68 @@ def _check_count(file: str, found: int, expected: int) -> None:
         raise _Skip("episode count disagrees with status.json", f"{file}: {found}, status.json: {expected}")
 
 
+def _checked(keys: dict[str, Any], file: str) -> dict[str, Any]:
+    """`keys` as read from `file`, each of its type in `_KEYS` (None: not recorded, where older files
+    may lack it). The one place they are checked: another type is damage, skipped with the key named,
+    not a TypeError or OverflowError later in grouping or arithmetic."""
+    for key, value in keys.items():
+        kind = _KEYS[key]
+        if value is None and key in _OPTIONAL:
+            continue
+        if not (_is_int(value) if kind is _COUNT else isinstance(value, str) and (value or kind is _TEXT)):
+            raise _Skip("invalid run metadata", f"{file}: {key} is {_shown(value)}, expected {kind}")
+    return keys
+
+
+def _shown(value: Any) -> str:
+    """A JSON value in a skip reason: short, and no repr of a deep or huge one."""
+    if value is None or isinstance(value, (bool, float)) or (isinstance(value, int) and abs(value) < 10**30):
+        return repr(value)
+    if isinstance(value, str):
+        return repr(value[:40]) + ("..." if len(value) > 40 else "")
+    return {list: "an array", dict: "an object", int: "a huge integer"}.get(type(value), type(value).__name__)
+
+
 def _read_binary(run_dir: str) -> tuple[Run, int | None]:
     """The run from its episodes.safetensors, and the size its episodes.csv was written with."""
     with safe_open(f"{run_dir}/episodes.safetensors", framework="np") as f:
-        meta = json.loads(f.metadata()["multipolar"])
+        meta = load_json(f.metadata()["multipolar"])
         t, r = f.get_tensor("timestep"), f.get_tensor("return")
+    if not isinstance(meta, dict):
+        raise TypeError("episodes.safetensors metadata is not a JSON object")
     if t.shape != r.shape or t.ndim != 1:
         raise ValueError(f"timestep {t.shape} and return {r.shape} columns differ")
-    budget, physics, design = meta.get("budget"), meta.get("physics"), meta.get("design")
-    if budget is None or "physics" not in meta:  # written before the metadata carried them: config.json has them
+    keys = _checked({key: meta.get(key) for key in _KEYS}, "episodes.safetensors")
+    if keys["budget"] is None or "physics" not in meta:  # not in the metadata of older files: in config.json
         cfg = _read_config(run_dir)
-        budget = budget or cfg.get("timesteps")
+        if keys["budget"] is None:
+            keys.update(_checked({"budget": cfg.get("timesteps")}, "config.json"))
         if "physics" not in meta:
-            physics, design = _physics(cfg), _design(cfg)
-    run = Run(name=meta["name"], env=meta["env"], method=meta["method"], k=int(meta["k"]), seed=int(meta["seed"]),
-              target=int(meta["target"]), timesteps=t, returns=r, trained_steps=meta.get("trained_steps"),
-              budget=budget, config=meta.get("config"), physics=str(physics or DEFAULT_PHYSICS),
-              design=str(design or DEFAULT_DESIGN))
-    return run, meta.get("csv_bytes")
+            keys.update(_checked({"physics": _physics(cfg), "design": _design(cfg)}, "config.json"))
+    run = Run(name=keys["name"], env=keys["env"], method=keys["method"], k=keys["k"], seed=keys["seed"],
+              target=keys["target"], timesteps=t, returns=r, trained_steps=keys["trained_steps"],
+              budget=keys["budget"], config=keys["config"], physics=keys["physics"] or DEFAULT_PHYSICS,
+              design=keys["design"] or DEFAULT_DESIGN)
+    return run, keys["csv_bytes"]
 
 
 def _read_config(run_dir: str) -> dict:
     with open(os.path.join(run_dir, "config.json"), "rb") as f:
-        cfg = json.loads(f.read())
+        cfg = load_json(f.read())
     if not isinstance(cfg, dict):
         raise TypeError("config.json is not a JSON object")
     return cfg
 
 
-def _physics(cfg: dict) -> str:
-    return str((cfg.get("target") or {}).get("physics") or DEFAULT_PHYSICS)
+def _physics(cfg: dict) -> Any:
+    """The target's physics as config.json has it (None: the default), for `_checked`."""
+    target = cfg.get("target")
+    return target.get("physics") if isinstance(target, dict) else None
 
 
-def _design(cfg: dict) -> str:
+def _design(cfg: dict) -> Any:
     design = cfg.get("design")
-    return str((design.get("name") if isinstance(design, dict) else design) or DEFAULT_DESIGN)
+    return design.get("name") if isinstance(design, dict) else design
 
 
 def _read_text(run_dir: str, trained_steps: int) -> Run:
@@ -301,10 +347,15 @@ def _read_text(run_dir: str, trained_steps: int) -> Run:
         t, r = read_episodes(Path(run_dir) / "episodes.csv")
     except ValueError as e:
         raise _Skip("episodes.csv damaged", str(e)) from None
-    return Run(name=cfg["name"], env=cfg["env"], method=cfg["method"], k=int(cfg["k"]), seed=int(cfg["seed"]),
-               target=int(cfg["target"]["id"]), timesteps=t, returns=r, trained_steps=trained_steps,
-               budget=cfg.get("timesteps", trained_steps), config=config_digest(cfg), physics=_physics(cfg),
-               design=_design(cfg))
+    target = cfg.get("target") if isinstance(cfg.get("target"), dict) else {}
+    keys = _checked({"name": cfg.get("name"), "env": cfg.get("env"), "method": cfg.get("method"), "k": cfg.get("k"),
+                     "seed": cfg.get("seed"), "target": target.get("id"),
+                     "budget": cfg.get("timesteps", trained_steps), "physics": _physics(cfg), "design": _design(cfg)},
+                    "config.json")
+    return Run(name=keys["name"], env=keys["env"], method=keys["method"], k=keys["k"], seed=keys["seed"],
+               target=keys["target"], timesteps=t, returns=r, trained_steps=trained_steps, budget=keys["budget"],
+               config=config_digest(cfg), physics=keys["physics"] or DEFAULT_PHYSICS,
+               design=keys["design"] or DEFAULT_DESIGN)
 
 
 def read_episodes(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
@@ -318,7 +369,10 @@ def read_episodes(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         return np.zeros(0), np.zeros(0)
     if not text.endswith("\n"):
         raise ValueError("it ends inside a row (cut short?)")
-    rows = list(csv.reader(io.StringIO(text)))
+    try:
+        rows = list(csv.reader(io.StringIO(text)))
+    except csv.Error as e:  # e.g. a field over the csv module's limit: no episode row is that long
+        raise ValueError(str(e)) from None
     header = rows[0]
     ti, ri = header.index("timestep"), header.index("return")
     if any(len(row) != len(header) for row in rows[1:]):
