@@ -235,8 +235,10 @@ def test_serialized_data_is_never_decoded_and_pickled_weights_are_refused(tmp_pa
     buf = io.BytesIO()
     torch.save({"mlp_extractor.policy_net.0.weight": WritesMarker(marker)}, buf)
     evil = rezip(zip_path, tmp_path / "evil.zip", {"policy.pth": buf.getvalue()})
-    proc = run_cli("zoo", "import-sb3", str(evil), "--env", "cartpole", "--default-instance", "--zoo", str(tmp_path))
-    assert_refused(proc, "policy.pth refused by torch's weights-only loader")
+    proc = run_cli("zoo", "import-sb3", str(evil), "--env", "cartpole", "--default-instance", "--zoo", str(tmp_path),
+                   env={"PYTHONWARNINGS": "default"})  # one line even with warnings shown: torch's are silenced
+    assert_refused(proc, "policy.pth refused by torch's weights-only loader", "not an allowed global")
+    assert "file an issue" not in proc.stderr and "allowlist" not in proc.stderr  # not torch's advice to trust it
     assert not marker.exists()
 
 

@@ -31,6 +31,7 @@ import math
 import pickle
 import re
 import struct
+import warnings
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -134,11 +135,16 @@ def _load_state_dict(raw: bytes, label: str) -> dict[str, np.ndarray]:
 
     _check_torch_zip(raw, label)
     try:
-        state = torch.load(io.BytesIO(raw), weights_only=True, map_location="cpu")
+        with warnings.catch_warnings():  # torch's notes on pickle protocols: a refusal below says what matters
+            warnings.simplefilter("ignore")
+            state = torch.load(io.BytesIO(raw), weights_only=True, map_location="cpu")
     except Exception as e:  # noqa: BLE001 - whatever torch refuses, the user sees why in one line
-        lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
-        why = next((ln for ln in lines if "WeightsUnpickler error" in ln), lines[0] if lines else type(e).__name__)
-        raise UserError(f"SB3 model {label}: policy.pth refused by torch's weights-only loader ({why})") from None
+        text = " ".join(ln.strip() for ln in str(e).splitlines() if ln.strip())
+        # torch's message advises weights_only=False ("arbitrary code execution") and filing an issue;
+        # what the file holds is the part after "WeightsUnpickler error:"
+        why = (text.split("WeightsUnpickler error:", 1)[1] if "WeightsUnpickler error:" in text else text).strip()
+        why = re.split(r"(?<=\.) (?=[A-Z])", why)[0] or type(e).__name__  # its first sentence, not the advice after
+        raise UserError(f"SB3 model {label}: policy.pth refused by torch's weights-only loader ({why[:160]})") from None
     if not isinstance(state, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor)
                                               for k, v in state.items()):
         raise UserError(f"SB3 model {label}: policy.pth is not a state dict of tensors")
