@@ -355,3 +355,18 @@ def test_library_checks_the_vecnormalize_file(tmp_path):
         find_vecnormalize(zip_path)
     with pytest.raises(UserError, match="exclude each other"):
         find_vecnormalize(zip_path, tmp_path / "acrobot.pkl", ignore=True)
+
+
+def test_a_refusal_quotes_no_more_of_the_pickle_than_a_line(tmp_path):
+    """A dtype argument that is a list of 1,000 references to one 1 MiB string: its repr would be a
+    gigabyte (3 GB of memory, then a traceback, before). The refusal names it in a few words."""
+    big = "x" * 2**20
+    binunicode = b"X" + len(big).to_bytes(4, "little") + big.encode()
+    blob = b"\x80\x02cnumpy\ndtype\n]q\x00(" + binunicode + b"q\x01" + b"h\x01" * 999 + b"e\x85R."
+    (tmp_path / "v.pkl").write_bytes(blob)
+    long_name = b"\x80\x02c" + b"m" * 2**20 + b"\nname\n."  # a global whose module name is a MiB long
+    (tmp_path / "g.pkl").write_bytes(long_name)
+    for name, phrase in (("v.pkl", "numpy dtype a list is not a plain number type"), ("g.pkl", "it asks for mmm")):
+        with pytest.raises(UserError, match=phrase) as e:
+            read_vecnormalize(tmp_path / name)
+        assert len(str(e.value)) < 300

@@ -254,15 +254,25 @@ class _NDArray:
 _NUMERIC_KINDS = "biuf"  # bool, int, uint, float: no object, void/structured, string or datetime
 
 
+def _describe(v: Any) -> str:
+    """A pickle's own value in a message: never its whole repr, which a list of references to one large
+    string makes gigabytes long."""
+    if isinstance(v, str):
+        return repr(v[:40]) + ("..." if len(v) > 40 else "")
+    if isinstance(v, np.dtype) and v.names is None:
+        return str(v)
+    return f"a {type(v).__name__}"
+
+
 def _dtype(name: Any, align: Any = False, copy: Any = True) -> np.dtype:
     if not isinstance(name, str) or not re.fullmatch(r"[<>|=]?(b1|[iu][1248]|f[248])", name):
-        raise pickle.UnpicklingError(f"numpy dtype {name!r} is not a plain number type")
+        raise pickle.UnpicklingError(f"numpy dtype {_describe(name)} is not a plain number type")
     return np.dtype(name)
 
 
 def _checked_dtype(dtype: Any) -> np.dtype:
     if not isinstance(dtype, np.dtype) or dtype.kind not in _NUMERIC_KINDS or dtype.names is not None:
-        raise pickle.UnpicklingError(f"array of dtype {dtype!r}, not a plain number type")
+        raise pickle.UnpicklingError(f"array of dtype {_describe(dtype)}, not a plain number type")
     return dtype
 
 
@@ -331,7 +341,7 @@ class SafeUnpickler(pickle.Unpickler):
         try:
             return ALLOWED_GLOBALS[(module, name)]
         except KeyError:
-            raise pickle.UnpicklingError(f"it asks for {module}.{name}, which no VecNormalize file needs "
+            raise pickle.UnpicklingError(f"it asks for {module[:64]}.{name[:64]}, which no VecNormalize file needs "
                                          "(loading it could run code)") from None
 
     def persistent_load(self, pid: Any) -> Any:
