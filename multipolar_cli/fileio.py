@@ -5,6 +5,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+import re
 import shutil
 import socket
 import tempfile
@@ -103,18 +104,36 @@ def _alive(pid: int) -> bool:
     return True
 
 
+def _small_json(path: Path) -> Any:
+    """A small regular file's JSON, else None: a FIFO (reading would block for good), a folder or a
+    huge file under a name we write is not ours."""
+    try:
+        if not path.is_file() or path.stat().st_size > 1 << 20:
+            return None
+        return json.loads(path.read_text())
+    except (OSError, ValueError, RecursionError):
+        return None
+
+
 def owner_gone(folder: Path) -> bool:
     """True when the process that made `folder` (its owner.json) has ended on this machine."""
-    try:
-        owner = json.loads((folder / OWNER_FILE).read_text())
-    except (OSError, ValueError):
+    owner = _small_json(folder / OWNER_FILE)
+    if not isinstance(owner, dict):
         return False  # made elsewhere or by an older version: only `multipolar clean` decides
     if owner.get("host") != socket.gethostname():
         return False
-    pid = int(owner.get("pid", 0))
+    pid = owner.get("pid", 0)
+    if not isinstance(pid, int) or isinstance(pid, bool) or not 0 < pid < 2**31:
+        return False
     if owner.get("boot") != _boot_id() or not _alive(pid):
         return True
     return owner.get("start") is not None and _start_time(pid) not in (None, owner["start"])
+
+
+# the names fileio gives temp files and staging folders (tempfile's 8 random characters) and that run
+# folders take while unfinished or being replaced: `clean` touches nothing else
+_TEMP_NAME = re.compile(r"\..+\.[a-z0-9_]{8}\.tmp")
+_PARTIAL_NAME = re.compile(r"\.partial-(replaced-)?[0-9a-f]{8}$")
 
 
 def leftovers(root: Path, failed_too: bool = True) -> list[Path]:
@@ -127,20 +146,21 @@ def leftovers(root: Path, failed_too: bool = True) -> list[Path]:
     for dirpath, dirnames, filenames in os.walk(root):
         for d in list(dirnames):
             p = Path(dirpath) / d
-            if d.startswith(".") and d.endswith(".tmp"):  # a `.partial-*` folder still being set up
+            if d.startswith("."):  # other tools' hidden folders (.git, .venv, caches) are not ours to walk
                 dirnames.remove(d)
-                if owner_gone(p) or _older_than(p, now, STALE_TMP_SECONDS):
+                # a `.partial-*` folder still being set up
+                if _TEMP_NAME.fullmatch(d) and (owner_gone(p) or _older_than(p, now, STALE_TMP_SECONDS)):
                     found.append(p)
                 continue
-            if ".partial-" not in d:
+            if not _PARTIAL_NAME.search(d):
                 continue
             dirnames.remove(d)  # nothing inside a partial folder is looked at on its own
             status = _status(p)
-            if "replaced" in d or owner_gone(p) or (failed_too and status == "failed"):
+            if "partial-replaced-" in d or owner_gone(p) or (failed_too and status == "failed"):
                 found.append(p)
         for f in filenames:
             p = Path(dirpath) / f
-            if f.startswith(".") and f.endswith(".tmp") and _older_than(p, now, STALE_TMP_SECONDS):
+            if _TEMP_NAME.fullmatch(f) and _older_than(p, now, STALE_TMP_SECONDS):
                 found.append(p)
     return sorted(found)
 
@@ -167,10 +187,8 @@ def make_owned_dir(path: Path) -> Path:
 
 
 def _status(folder: Path) -> str | None:
-    try:
-        return json.loads((folder / "status.json").read_text()).get("status")
-    except (OSError, ValueError, AttributeError):
-        return None
+    status = _small_json(folder / "status.json")
+    return status.get("status") if isinstance(status, dict) else None
 
 
 def remove(paths: list[Path]) -> None:

@@ -47,17 +47,30 @@ def test_only_folders_of_ended_owners_and_stale_temp_files_are_leftovers(tmp_pat
         failed = owned(tmp_path / "h.partial-00000008")
         (failed / "status.json").write_text(json.dumps({"status": "failed"}))
         # set-up folders of `make_owned_dir` (hidden, .tmp): by owner when they have one, else by age
-        setup_dead = owned(tmp_path / ".i.partial-00000009.abc.tmp", pid=dead_pid())
-        setup_young = tmp_path / ".j.partial-0000000a.abd.tmp"
+        setup_dead = owned(tmp_path / ".i.partial-00000009.abcdefgh.tmp", pid=dead_pid())
+        setup_young = tmp_path / ".j.partial-0000000a.abcdefgi.tmp"
         setup_young.mkdir()
-        setup_old = tmp_path / ".k.partial-0000000b.abe.tmp"
+        setup_old = tmp_path / ".k.partial-0000000b.abcdefgj.tmp"
         setup_old.mkdir()
         age(setup_old, STALE_TMP_SECONDS + 60)
-        tmp_young = tmp_path / ".x.json.123.tmp"
+        tmp_young = tmp_path / ".x.json.12345678.tmp"
         tmp_young.write_text("{")
-        tmp_old = tmp_path / ".y.json.456.tmp"
+        tmp_old = tmp_path / ".y.json.456_789a.tmp"
         tmp_old.write_text("{")
         age(tmp_old, STALE_TMP_SECONDS + 60)
+        # not ours: other tools' hidden folders, temp-like names fileio never makes, FIFOs under our names
+        # (reading one would block clean for good)
+        foreign = [tmp_path / ".git" / ".index.abcdefgh.tmp", tmp_path / ".venv" / "x.partial-0000000e",
+                   tmp_path / ".z.tmp", tmp_path / "notes.partial-draft"]
+        for p in foreign:
+            p.parent.mkdir(parents=True, exist_ok=True)
+            p.mkdir() if "partial" in p.name else p.write_text("{")
+            age(p, STALE_TMP_SECONDS + 60)
+        (foreign[1] / "status.json").write_text(json.dumps({"status": "failed"}))
+        fifo = owned(tmp_path / "m.partial-0000000f")
+        (fifo / "owner.json").unlink()
+        os.mkfifo(fifo / "owner.json")
+        os.mkfifo(fifo / "status.json")
         # with the sleeper's real start time it is the sleeper's folder, alive
         rec = {**owner_record(), "pid": sleeper.pid}
         rec["start"] = int(Path(f"/proc/{sleeper.pid}/stat").read_text().rsplit(")", 1)[1].split()[19])
@@ -73,7 +86,9 @@ def test_only_folders_of_ended_owners_and_stale_temp_files_are_leftovers(tmp_pat
         assert f"removed {len(gone)} leftover(s)" in proc.stderr
         assert not any(p.exists() for p in gone)
         assert {p.name for p in tmp_path.iterdir()} == {p.name for p in (
-            live, other_host, ownerless, failed, setup_young, tmp_young, sleepers)}
+            live, other_host, ownerless, failed, setup_young, tmp_young, sleepers, fifo, *foreign)} - {".index.abcdefgh.tmp",
+            "x.partial-0000000e"} | {".git", ".venv"}
+        assert all(p.exists() for p in foreign)
     finally:
         sleeper.kill()
         sleeper.wait()
@@ -85,3 +100,21 @@ def test_an_owned_folder_appears_with_its_owner_or_not_at_all(tmp_path):
     assert json.loads((folder / OWNER_FILE).read_text())["pid"] == os.getpid()
     assert [p.name for p in folder.parent.iterdir()] == [folder.name]  # no set-up folder left beside it
     assert leftovers(folder.parent) == []
+
+
+def test_upgrade_and_clean_pass_over_fifos_under_our_file_names(tmp_path):
+    """Opening a FIFO blocks until someone writes to it: `upgrade` and `clean` read regular files only."""
+    import subprocess
+    import sys
+
+    os.mkfifo(tmp_path / "x.safetensors")
+    run = tmp_path / "r.partial-00000010"
+    run.mkdir()
+    os.mkfifo(run / "status.json")
+    os.mkfifo(run / "owner.json")
+    for args in (["upgrade", str(tmp_path)], ["clean", str(tmp_path), "--dry-run"]):
+        proc = subprocess.run([sys.executable, "-m", "multipolar_cli", *args], capture_output=True, text=True,
+                              timeout=120, env={**os.environ, "PYTHONWARNINGS": "ignore"})
+        assert proc.returncode == 0, proc.stderr
+    assert "0 file(s) upgraded" in subprocess.run([sys.executable, "-m", "multipolar_cli", "upgrade", str(tmp_path)],
+                                                 capture_output=True, text=True, timeout=120).stderr

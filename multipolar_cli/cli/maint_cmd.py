@@ -54,7 +54,8 @@ def upgrade(
     for root in paths:
         if not root.exists():
             raise UserError(f"{root} does not exist")
-        files = [root] if root.is_file() else sorted(root.rglob("*.safetensors"))
+        # regular files only: opening a FIFO under a .safetensors name would block for good
+        files = [root] if root.is_file() else sorted(f for f in root.rglob("*.safetensors") if f.is_file())
         for f in files:
             kind = needs_upgrade(f)
             if kind == "source":
