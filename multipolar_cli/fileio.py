@@ -191,9 +191,14 @@ def _status(folder: Path) -> str | None:
     return status.get("status") if isinstance(status, dict) else None
 
 
-def remove(paths: list[Path]) -> None:
+def remove(paths: list[Path]) -> list[Path]:
+    """Remove each path (a symlink itself, never its target); returns those still there after."""
     for p in paths:
-        if p.is_dir() and not p.is_symlink():
-            shutil.rmtree(p, ignore_errors=True)
-        else:
-            p.unlink(missing_ok=True)
+        try:
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                p.unlink(missing_ok=True)
+        except OSError:
+            pass
+    return [p for p in paths if p.exists() or p.is_symlink()]

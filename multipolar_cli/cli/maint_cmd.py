@@ -30,9 +30,15 @@ def clean(
     found = [p for f in folders for p in leftovers(f, failed_too=not keep_failed)]
     for p in found:
         print(p)
-    if not dry_run:
-        remove(found)
-    err.print(f"{'would remove' if dry_run else 'removed'} {len(found)} leftover(s)", highlight=False)
+    if dry_run:
+        err.print(f"would remove {len(found)} leftover(s)", highlight=False)
+        return
+    kept = remove(found)
+    for p in kept:
+        err.print(f"could not remove {p}", highlight=False)
+    err.print(f"removed {len(found) - len(kept)} leftover(s)", highlight=False)
+    if kept:
+        raise typer.Exit(1)
 
 
 @app.command("upgrade")

@@ -20,17 +20,19 @@ import os
 import re
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 from multipolar_cli.errors import UserError
 from multipolar_cli.zoo.store import SourceMeta, ZooEntry, import_entries, load_source
 
 ZOO_PATTERNS = ("*.safetensors",)  # the only files a pull fetches: what `load_source` reads
 CARD_FILE = "README.md"
-# bounds on what a repo can make us download (checked on the file sizes the Hub lists before any download);
+# bounds on what a repo can make us download (checked on the file sizes the Hub lists before any download, and
+# enforced on the bytes received);
 # a zoo entry is a small MLP (the shipped ones are 24 KB)
 MAX_FILE_BYTES = 64 * 2**20
 MAX_FILES = 4096
+MAX_TOTAL_BYTES = 256 * 2**20  # a pull holds all its files in memory for the check
 REVISION_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._/-]{0,199}$")
 
 
@@ -219,33 +221,113 @@ def _where(repo_id: str, revision: str | None, commit: str | None = None) -> str
 
 
 def _snapshot(repo_id: str, revision: str | None, patterns: Sequence[str]) -> tuple[Path, str, list[Path]]:
-    from huggingface_hub import HfApi, constants, snapshot_download
-    from huggingface_hub.utils import filter_repo_objects
+    from huggingface_hub import constants, snapshot_download
+    from huggingface_hub.errors import HFValidationError
 
     _check_repo_id(repo_id)
-    offline = constants.HF_HUB_OFFLINE  # what huggingface_hub's own offline checks read
+    if constants.HF_HUB_OFFLINE:  # what huggingface_hub's own offline checks read; the cache was checked online
+        with _hub_errors(repo_id, revision):
+            folder = Path(snapshot_download(repo_id, revision=revision, allow_patterns=list(patterns)))
+        return folder, folder.name, matching_files(folder, patterns)
     with _hub_errors(repo_id, revision):
-        sha = None
-        if not offline:
-            info = HfApi().model_info(repo_id, revision=revision, files_metadata=True)
-            sha = info.sha
-            by_name = {s.rfilename: s for s in info.siblings or []}
-            wanted = list(filter_repo_objects(sorted(by_name), allow_patterns=list(patterns)))
-            if len(wanted) > MAX_FILES:
-                raise UserError(f"hub: {_where(repo_id, revision, sha)} has {len(wanted)} files matching "
-                                f"{', '.join(patterns)}, more than the {MAX_FILES} a pull takes")
-            for name in wanted:
-                size = by_name[name].size
-                if size is not None and size > MAX_FILE_BYTES:
-                    raise UserError(f"hub: {_where(repo_id, revision, sha)}: {name} has {size:,} bytes, more than "
-                                    f"the {MAX_FILE_BYTES:,} a zoo file may have; nothing was downloaded")
-            if not wanted:  # nothing to fetch: say so without a download call
-                return Path(), sha, []
-        folder = Path(snapshot_download(repo_id, revision=revision, allow_patterns=list(patterns)))
+        sha, wanted = _checked_listing(repo_id, revision, patterns)
+        if not wanted:  # nothing to fetch: say so without a download call
+            return Path(), sha, []
+        # file by file from the checked list: snapshot_download would fetch what a separate tree listing
+        # names, which a server need not keep in line with this one. By `revision`, not `sha`, so that the
+        # cache records the revision for offline use; the folder check below pins the commit
+        try:  # downloads nothing; caches the commit's tree listing, which tells an offline pull what it lacks
+            snapshot_download(repo_id, revision=sha, allow_patterns=[])
+        except (ValueError, TypeError, KeyError, AttributeError, RecursionError) as e:
+            if isinstance(e, HFValidationError):
+                raise
+            raise UserError(f"hub: the Hub's answer for {_where(repo_id, revision)} is not a model repo listing: "
+                            f"{(str(e).splitlines() or [''])[0][:200] or type(e).__name__}") from None
+        folder = None
+        for name, size in wanted.items():
+            path = Path(_download(repo_id, revision, sha, name, size))
+            here = path.parents[len(PurePosixPath(name).parts) - 1]
+            if folder is not None and here != folder:
+                raise UserError(f"hub: {repo_id} moved to another commit during the pull; pull again")
+            folder = here
+            if path.stat().st_size != size:  # e.g. a cached copy: checked before anyone reads it
+                raise UserError(f"hub: {_where(repo_id, revision, sha)}: {name} has {path.stat().st_size:,} bytes, "
+                                f"not the {size:,} the Hub lists; pull again")
     commit = folder.name  # the cache keeps each commit's files in snapshots/<sha>
-    if sha is not None and commit != sha:
+    if commit != sha:
         raise UserError(f"hub: {repo_id} moved to another commit during the pull; pull again")
     return folder, commit, matching_files(folder, patterns)
+
+
+def _checked_listing(repo_id: str, revision: str | None, patterns: Sequence[str]) -> tuple[str, dict[str, int]]:
+    """The commit sha and {name: listed size} of the files matching `patterns`, bounded and checked, from the
+    Hub's model_info; any answer that is not a sane listing is one UserError naming the repo."""
+    from huggingface_hub import HfApi
+    from huggingface_hub.errors import HfHubHTTPError, HFValidationError
+    from huggingface_hub.utils import filter_repo_objects
+
+    bad = f"hub: the Hub's answer for {_where(repo_id, revision)} is not a model repo listing"
+    try:
+        info = HfApi().model_info(repo_id, revision=revision, files_metadata=True)
+        sha = info.sha
+        by_name = {s.rfilename: s.size for s in info.siblings or []}
+    except (HfHubHTTPError, HFValidationError):
+        raise
+    except (ValueError, TypeError, KeyError, AttributeError, RecursionError) as e:  # HTML, wrong shape, too deep
+        text = (str(e).splitlines() or [""])[0][:200]
+        raise UserError(f"{bad}: {text or type(e).__name__}") from None
+    if not (isinstance(sha, str) and re.fullmatch(r"[0-9a-f]{40}", sha)):
+        raise UserError(f"{bad}: its commit sha is {str(sha)[:60]!r}")
+    names = [n for n in by_name if isinstance(n, str)]
+    if len(names) != len(by_name):
+        raise UserError(f"{bad}: a file name is not a string")
+    wanted = list(filter_repo_objects(sorted(names), allow_patterns=list(patterns)))
+    where = _where(repo_id, revision, sha)
+    if len(wanted) > MAX_FILES:
+        raise UserError(f"hub: {where} has {len(wanted)} files matching {', '.join(patterns)}, more than the "
+                        f"{MAX_FILES} a pull takes")
+    for name in wanted:
+        parts = name.split("/")
+        if name.startswith("/") or "\\" in name or any(p in ("", ".", "..") for p in parts) or \
+                any(ord(c) < 32 for c in name):
+            raise UserError(f"{bad}: file name {name[:200]!r} is not a plain relative path")
+        size = by_name[name]
+        if not isinstance(size, int) or isinstance(size, bool) or size < 0:  # unlisted: nothing would bound it
+            raise UserError(f"{bad}: no size listed for {name}; nothing was downloaded")
+        if size > MAX_FILE_BYTES:
+            raise UserError(f"hub: {where}: {name} has {size:,} bytes, more than the {MAX_FILE_BYTES:,} a zoo file "
+                            "may have; nothing was downloaded")
+    total = sum(by_name[n] for n in wanted)
+    if total > MAX_TOTAL_BYTES:  # the check reads every file into memory at once
+        raise UserError(f"hub: {where}: its files matching {', '.join(patterns)} have {total:,} bytes in all, more "
+                        f"than the {MAX_TOTAL_BYTES:,} a pull takes; nothing was downloaded")
+    return sha, {n: by_name[n] for n in wanted}
+
+
+def _download(repo_id: str, revision: str | None, sha: str, name: str, size: int) -> str:
+    """One file into the Hub cache, its download stopped as soon as more than `size` bytes arrive (huggingface_hub
+    would take whatever the server sends and compare only at the end)."""
+    from huggingface_hub import constants, hf_hub_download
+    from huggingface_hub.file_download import repo_folder_name
+    from huggingface_hub.utils.tqdm import tqdm
+
+    class Capped(tqdm):
+        got = 0
+
+        def update(self, n=1):
+            self.got += n or 0  # called with each chunk before it is written
+            if self.got > size:
+                raise UserError(f"hub: {repo_id} (commit {sha[:12]}) sent more than the {size:,} bytes it lists for "
+                                f"{name}; the download was stopped")
+            return super().update(n)
+
+    try:
+        return hf_hub_download(repo_id, name, revision=revision, tqdm_class=Capped)
+    except UserError:  # the partial file would only be resumed (and grow) by the next pull: remove it
+        blobs = Path(constants.HF_HUB_CACHE) / repo_folder_name(repo_id=repo_id, repo_type="model") / "blobs"
+        for part in blobs.glob("*.incomplete"):
+            part.unlink(missing_ok=True)
+        raise
 
 
 def _cached_tree(repo_id: str, commit: str) -> list:
@@ -286,6 +368,7 @@ def _hub_errors(repo_id: str, revision: str | None, writing: bool = False) -> It
     """Turn what huggingface_hub and its HTTP library raise into one line, with a hint on what to do."""
     from huggingface_hub import constants, get_token
     from huggingface_hub.errors import (
+        FileMetadataError,
         GatedRepoError,
         HfHubHTTPError,
         HFValidationError,
@@ -317,10 +400,16 @@ def _hub_errors(repo_id: str, revision: str | None, writing: bool = False) -> It
         message = f"hub: {where}: a file listed by the Hub is missing; pull again"
     except OfflineModeIsEnabled:
         message = f"hub: HF_HUB_OFFLINE=1 is set, and {where} needs the Hub"
-    except LocalEntryNotFoundError:  # the Hub could not be used, and the cache lacks some or all of the files
-        why = "HF_HUB_OFFLINE=1 is set" if constants.HF_HUB_OFFLINE else f"cannot reach {hub}"
-        message = (f"hub: {why}, and {where} is not (or not wholly) in the local Hub cache ({constants.HF_HUB_CACHE}); "
-                   "pull it once online")
+    except LocalEntryNotFoundError as e:  # the Hub could not be used, and the cache lacks some or all of the files
+        cause = e.__cause__
+        if isinstance(cause, (HfHubHTTPError, FileMetadataError)):  # it was reached, and answered badly
+            status = getattr(getattr(cause, "response", None), "status_code", None)
+            said = f"HTTP {status}" if isinstance(cause, HfHubHTTPError) else (str(cause).splitlines() or [""])[0][:200]
+            message = f"hub: {hub} answered with an error for a file of {where} ({said}); try again later"
+        else:
+            why = "HF_HUB_OFFLINE=1 is set" if constants.HF_HUB_OFFLINE else f"cannot reach {hub}"
+            message = (f"hub: {why}, and {where} is not (or not wholly) in the local Hub cache "
+                       f"({constants.HF_HUB_CACHE}); pull it once online")
     except HfHubHTTPError as e:
         status = e.response.status_code if e.response is not None else None
         if status == 401:
@@ -332,6 +421,11 @@ def _hub_errors(repo_id: str, revision: str | None, writing: bool = False) -> It
         else:
             said = (e.server_message or "").strip().splitlines()
             message = f"hub: {hub} answered HTTP {status} for {where}" + (f": {said[0]}" if said else "")
+    except OSError as e:
+        if not str(e).startswith("Consistency check failed"):
+            raise  # the disk's, reported by the CLI as such
+        # huggingface_hub's own message is two lines and suggests an option the CLI does not have
+        message = f"hub: {where}: {str(e).splitlines()[0]} Pull again"
     except ValueError as e:
         if not (isinstance(e, HFValidationError) or str(e).startswith("Invalid metadata")):
             raise  # a bug of ours, not the user's to fix
