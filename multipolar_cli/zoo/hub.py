@@ -238,11 +238,10 @@ def _snapshot(repo_id: str, revision: str | None, patterns: Sequence[str]) -> tu
         # cache records the revision for offline use; the folder check below pins the commit
         try:  # downloads nothing; caches the commit's tree listing, which tells an offline pull what it lacks
             snapshot_download(repo_id, revision=sha, allow_patterns=[])
-        except (ValueError, TypeError, KeyError, AttributeError, RecursionError) as e:
-            if isinstance(e, HFValidationError):
-                raise
-            raise UserError(f"hub: the Hub's answer for {_where(repo_id, revision)} is not a model repo listing: "
-                            f"{(str(e).splitlines() or [''])[0][:200] or type(e).__name__}") from None
+        except HFValidationError:
+            raise
+        except _LISTING_ERRORS as e:
+            raise _not_a_listing(repo_id, revision, e) from None
         folder = None
         for name, size in wanted.items():
             path = Path(_download(repo_id, revision, sha, name, size))
@@ -259,11 +258,20 @@ def _snapshot(repo_id: str, revision: str | None, patterns: Sequence[str]) -> tu
     return folder, commit, matching_files(folder, patterns)
 
 
+_LISTING_ERRORS = (ValueError, TypeError, KeyError, AttributeError, RecursionError)  # HTML, wrong shape, too deep
+
+
+def _not_a_listing(repo_id: str, revision: str | None, e: BaseException) -> UserError:
+    text = (str(e).splitlines() or [""])[0][:200]
+    return UserError(f"hub: the Hub's answer for {_where(repo_id, revision)} is not a model repo listing: "
+                     f"{text or type(e).__name__}")
+
+
 def _checked_listing(repo_id: str, revision: str | None, patterns: Sequence[str]) -> tuple[str, dict[str, int]]:
     """The commit sha and {name: listed size} of the files matching `patterns`, bounded and checked, from the
     Hub's model_info; any answer that is not a sane listing is one UserError naming the repo."""
     from huggingface_hub import HfApi
-    from huggingface_hub.errors import HfHubHTTPError, HFValidationError
+    from huggingface_hub.errors import HFValidationError
     from huggingface_hub.utils import filter_repo_objects
 
     bad = f"hub: the Hub's answer for {_where(repo_id, revision)} is not a model repo listing"
@@ -271,11 +279,10 @@ def _checked_listing(repo_id: str, revision: str | None, patterns: Sequence[str]
         info = HfApi().model_info(repo_id, revision=revision, files_metadata=True)
         sha = info.sha
         by_name = {s.rfilename: s.size for s in info.siblings or []}
-    except (HfHubHTTPError, HFValidationError):
+    except HFValidationError:  # (a ValueError: a bad repo id or revision, which _hub_errors words)
         raise
-    except (ValueError, TypeError, KeyError, AttributeError, RecursionError) as e:  # HTML, wrong shape, too deep
-        text = (str(e).splitlines() or [""])[0][:200]
-        raise UserError(f"{bad}: {text or type(e).__name__}") from None
+    except _LISTING_ERRORS as e:
+        raise _not_a_listing(repo_id, revision, e) from None
     if not (isinstance(sha, str) and re.fullmatch(r"[0-9a-f]{40}", sha)):
         raise UserError(f"{bad}: its commit sha is {str(sha)[:60]!r}")
     names = [n for n in by_name if isinstance(n, str)]
