@@ -147,12 +147,13 @@ def _learn(model: BaseAlgorithm, timesteps: int, report: ProgressFn, extra: Sequ
         if bad:
             raise UserError(f"diverged after {model.num_timesteps:,} steps: NaN or infinite weights in {bad[0]} "
                             f"({first}){_why_nonfinite(model)} (status failed)") from None
-        if not _finite_observations(model, "sources"):
-            raise UserError(f"a source gave NaN or infinite actions after {model.num_timesteps:,} steps: its weights "
-                            f"or statistics overflow float32 on these observations (status failed)") from None
+        # the env first: the sources read its observations, so NaN states make NaN source actions too
         if not _finite_observations(model):
             raise UserError(f"the environment gave NaN or infinite observations after {model.num_timesteps:,} steps: "
                             f"its parameters take the simulation out of range (status failed)") from None
+        if not _finite_observations(model, "sources"):
+            raise UserError(f"a source gave NaN or infinite actions after {model.num_timesteps:,} steps: its weights "
+                            f"or statistics overflow float32 on these observations (status failed)") from None
         if isinstance(e, AssertionError) and _raised_in_env(e):  # e.g. Box2D refusing a degenerate body
             raise UserError(f"the environment failed after {model.num_timesteps:,} steps: {first} (its parameters "
                             f"may be out of the simulator's range; status failed)") from None
