@@ -83,16 +83,16 @@ class SourceActor:
                 raise ValueError("action bounds do not match the output layer")
             if np.any(self.action_low > self.action_high):
                 raise ValueError("action bounds with low above high")
-        arrays = [*self.weights, *self.biases, *(a for a in (self.obs_mean, self.obs_var, self.action_low,
-                                                             self.action_high) if a is not None)]
-        if not all(isinstance(a, np.ndarray) and np.issubdtype(a.dtype, np.floating) for a in arrays):
+        # the bank computes in float32 (a float64 weight of 1e300 would act as inf there); the statistics
+        # normalise in float64
+        in_float32 = [*self.weights, *self.biases, *(a for a in (self.action_low, self.action_high) if a is not None)]
+        stats = [a for a in (self.obs_mean, self.obs_var) if a is not None]
+        if not all(isinstance(a, np.ndarray) and np.issubdtype(a.dtype, np.floating) for a in in_float32 + stats):
             raise ValueError("weights, statistics and bounds must be floating-point arrays")
-        if not all(np.all(np.isfinite(a)) for a in arrays):
+        if not all(np.all(np.isfinite(a)) for a in stats):
             raise ValueError("weights, statistics and bounds must be finite numbers")
-        # the bank computes in float32: a float64 weight of 1e300 would act as inf there
         with np.errstate(over="ignore"):
-            in_float32 = [*self.weights, *self.biases, *(a for a in (self.action_low, self.action_high) if a is not None)]
-            if not all(np.all(np.isfinite(a.astype(np.float32))) for a in in_float32):
+            if not all(np.all(np.isfinite(a.astype(np.float32, copy=False))) for a in in_float32):
                 raise ValueError("weights, biases and action bounds must be finite in float32 (the bank computes in it)")
         if self.obs_clip > float(np.finfo(np.float32).max):  # normalised inputs are clipped, then cast to float32
             raise ValueError("obs_clip must be finite in float32 (the bank computes in it)")
