@@ -104,14 +104,23 @@ def _alive(pid: int) -> bool:
     return True
 
 
+def load_json(data: bytes | str) -> Any:
+    """json.loads, with nesting too deep to decode a ValueError like any other bad JSON (a damaged or
+    hostile file, not a RecursionError traceback)."""
+    try:
+        return json.loads(data)
+    except RecursionError:
+        raise ValueError("JSON nested too deeply") from None
+
+
 def _small_json(path: Path) -> Any:
     """A small regular file's JSON, else None: a FIFO (reading would block for good), a folder or a
     huge file under a name we write is not ours."""
     try:
         if not path.is_file() or path.stat().st_size > 1 << 20:
             return None
-        return json.loads(path.read_text())
-    except (OSError, ValueError, RecursionError):
+        return load_json(path.read_text())
+    except (OSError, ValueError):
         return None
 
 

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from multipolar_cli.errors import UserError
-from multipolar_cli.fileio import atomic_write
+from multipolar_cli.fileio import atomic_write, load_json
 from multipolar_cli.report.runs import (
     Group,
     Run,
@@ -21,7 +21,6 @@ from multipolar_cli.report.runs import (
     group_key,
     group_order,
     label,
-    load_json,
 )
 
 if TYPE_CHECKING:

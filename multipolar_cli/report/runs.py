@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 import os
 from dataclasses import dataclass
@@ -22,6 +21,7 @@ import numpy as np
 from safetensors import SafetensorError, safe_open
 
 from multipolar_cli.errors import UserError
+from multipolar_cli.fileio import load_json
 
 # = multipolar_cli.envs.DEFAULT_PHYSICS, not imported from there: that would import gymnasium
 DEFAULT_PHYSICS = "correct"
@@ -175,15 +175,6 @@ def load_runs(root: str | Path, skipped: list[Skipped] | None = None,
         else:
             unique[run.name] = run
     return list(unique.values())
-
-
-def load_json(data: bytes | str) -> Any:
-    """json.loads, with nesting too deep to decode a ValueError like any other bad JSON (a damaged or
-    hostile file, not a RecursionError traceback)."""
-    try:
-        return json.loads(data)
-    except RecursionError:
-        raise ValueError("JSON nested too deeply") from None
 
 
 def _unfinished(path: str) -> Skipped:
