@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shutil
 from pathlib import Path
 
@@ -175,3 +176,26 @@ def test_cli_export_and_evaluate_refuse_a_tampered_run_in_one_line(run, tmp_path
     norm = tampered(run, tmp_path / "norm", set_key("obs_norm", value="x"))
     assert_user_error(run_cli("evaluate", str(norm), "--episodes", "1"),
                       f"{norm / 'policy.safetensors'}: malformed metadata, obs_norm is a string")
+
+
+def test_a_run_naming_code_imports_it_only_with_trust_code(run, tmp_path):
+    """The hash has no key: a stranger's run folder can name any module. Nothing is imported unless asked."""
+    code = tmp_path / "code"
+    code.mkdir()
+    marker = tmp_path / "imported"
+    (code / "planted_module.py").write_text(f"open({str(marker)!r}, 'w').close()\nCONTROLLER = 1\n")
+    bad = tampered(run, tmp_path / "run", first_source(kind="py", pinned="py:planted_module:CONTROLLER"))
+    env = {"PYTHONPATH": os.pathsep.join([str(code), str(Path(__file__).resolve().parents[1])])}
+    assert_user_error(run_cli("evaluate", str(bad), "--episodes", "1", env=env),
+                      "source src-0 of this run is Python code (src-0, imported as py:planted_module:CONTROLLER)")
+    out = tmp_path / "x.onnx"
+    assert_user_error(run_cli("export", str(bad), "-o", str(out), env=env),
+                      "source src-0 is a Python controller (src-0, imported as py:planted_module:CONTROLLER), "
+                      "not MLP data")
+    with pytest.raises(UserError, match="is Python code"):
+        load_target(bad)
+    assert not marker.exists() and not out.exists()
+    # asked to, it imports the module (which is not a controller: refused after, in one line)
+    assert_user_error(run_cli("evaluate", str(bad), "--episodes", "1", "--trust-code", env=env),
+                      "planted_module:CONTROLLER is a int, not a multipolar_cli.zoo.controllers.Controller")
+    assert marker.exists()

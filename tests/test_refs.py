@@ -73,10 +73,12 @@ def test_py_reference_records_its_code_identity():
     assert s.kind == "py" and s.id == "falling" and s.meta.instance is None
     rec = s.record()
     assert rec["pinned"] == "py:tests.test_refs:FALLING" and len(rec["provenance"]["module_sha256"]) == 64
-    again, = rebuild([rec], Zoo(), None)
+    with pytest.raises(UserError, match="is Python code"):  # a record is data: code only when trusted
+        rebuild([rec], Zoo(), None)
+    again, = rebuild([rec], Zoo(), None, trust_code=True)
     assert again.actor is FALLING
     with pytest.raises(UserError, match="not the one this run was trained with"):
-        rebuild([{**rec, "content_hash": "sha256:" + "0" * 64}], Zoo(), None)
+        rebuild([{**rec, "content_hash": "sha256:" + "0" * 64}], Zoo(), None, trust_code=True)
 
 
 @pytest.mark.parametrize("ref,fragment", [
@@ -120,11 +122,16 @@ def test_transfer_mixes_a_zoo_source_a_file_and_an_installed_controller_plugin(t
     assert [r["kind"] for r in records] == ["zoo", "file", "py"]
     assert records[2]["ref"] == "plugin:cartpole-pd" and records[2]["provenance"]["package"] == "multipolar-controllers"
     assert records[2]["provenance"]["version"] == "0.1.0"
-    ev = subprocess.run([sys.executable, "-m", "multipolar_cli", "evaluate", str(run), "--episodes", "1"],
-                        env=env, capture_output=True, text=True, timeout=600)
+    evaluate = [sys.executable, "-m", "multipolar_cli", "evaluate", str(run), "--episodes", "1"]
+    # a run folder is data: the controller it names is imported only when the user says so
+    refused = subprocess.run(evaluate, env=env, capture_output=True, text=True, timeout=600)
+    assert refused.returncode == 2 and len(refused.stderr.strip().splitlines()) == 1, refused.stderr
+    assert "source cartpole-pd of this run is Python code (plugin:cartpole-pd, imported as py:" in refused.stderr
+    assert "--trust-code" in refused.stderr
+    ev = subprocess.run([*evaluate, "--trust-code"], env=env, capture_output=True, text=True, timeout=600)
     assert ev.returncode == 0, ev.stderr
     # without the plugin installed the run cannot be rebuilt, and says why in one line
-    gone = run_cli("evaluate", str(run), "--episodes", "1")
+    gone = run_cli("evaluate", str(run), "--episodes", "1", "--trust-code")
     assert gone.returncode == 2 and "plugin:cartpole-pd" in gone.stderr
     assert len(gone.stderr.strip().splitlines()) == 1
 

@@ -23,6 +23,9 @@ def evaluate(
     zoo: Annotated[Optional[Path], typer.Option("--zoo", help="Zoo holding the sources (default: the "
                                                 "one the run was trained with).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+    trust_code: Annotated[bool, typer.Option("--trust-code", help="Import the Python-controller sources (py:, "
+                                             "plugin:) the runs name, which runs their modules' code: for runs "
+                                             "you made or trust.")] = False,
 ) -> None:
     """Deterministic returns of trained targets in their own instance (policy.safetensors + sources).
 
@@ -34,7 +37,7 @@ def evaluate(
 
     if episodes < 1:
         raise UserError("--episodes must be at least 1")
-    targets = [(d, load_target(d, zoo)) for d in run_dirs]  # every folder checked before any episode runs
+    targets = [(d, load_target(d, zoo, trust_code)) for d in run_dirs]  # every folder checked before any episode runs
     rows = []
     for d, target in targets:
         r = episode_returns(target.family, target.params, target.act, episodes, seed, target.physics)

@@ -33,6 +33,7 @@ from multipolar_cli.deploy.target import Target, load_target, policy_forward
 from multipolar_cli.errors import UserError
 from multipolar_cli.fileio import atomic_write, check_output_dir
 from multipolar_cli.zoo.sources import SourceActor
+from multipolar_cli.zoo.refs import CodeSourceRefused
 
 OPSET = 17
 INPUT, OUTPUT = "obs", "action"
@@ -258,7 +259,12 @@ def export(run_dir: str | Path, path: str | Path, zoo: str | Path | None = None)
     """Load the trained target in `run_dir` (its sources from `zoo`, checked against their recorded
     hashes) and write it as one ONNX graph to `path`."""
     _require("onnx")  # before loading the target
-    return export_target(load_target(run_dir, zoo), path)
+    try:
+        target = load_target(run_dir, zoo)
+    except CodeSourceRefused as e:  # refused before importing it: code has no graph anyway
+        raise UserError(f"source {e.source_id} is a Python controller ({e.ref}), not MLP data: "
+                        "it cannot go into an ONNX graph") from None
+    return export_target(target, path)
 
 
 def describe(path: str | Path) -> str:

@@ -6,7 +6,8 @@
 
 The policy's weights come from `policy.safetensors` (no pickle); its sources are found again from the
 references the run recorded (zoo ids in the run's zoo or `zoo`, files, pinned Hub commits, controllers)
-and must match the content hashes recorded at training time.
+and must match the content hashes recorded at training time. Controllers are code: a run folder that
+names one loads only with `load_target(..., trust_code=True)` (`multipolar evaluate --trust-code`).
 """
 
 from __future__ import annotations
@@ -159,7 +160,9 @@ def upgrade_policy_v1(run_dir: str | Path) -> Path:
     return path
 
 
-def load_target(run_dir: str | Path, zoo: str | Path | None = None) -> Target:
+def load_target(run_dir: str | Path, zoo: str | Path | None = None, trust_code: bool = False) -> Target:
+    """The trained target in `run_dir`, its sources rebuilt and checked against their recorded hashes.
+    Sources that are Python code (py:, plugin:) are imported only with `trust_code` (see `rebuild`)."""
     run_dir = Path(run_dir)
     path = run_dir / "policy.safetensors"
     if not run_dir.is_dir():
@@ -184,7 +187,7 @@ def load_target(run_dir: str | Path, zoo: str | Path | None = None) -> Target:
     if bad:
         raise UserError(f"{path}: {bad[0]} holds NaN or infinite values")
     try:
-        return _build(meta, tensors, zoo)
+        return _build(meta, tensors, zoo, trust_code)
     except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as e:  # a tampered or foreign file
         raise UserError(f"{path} does not describe a loadable target ({type(e).__name__}: "
                         f"{str(e).splitlines()[0] if str(e) else ''})") from None
@@ -270,7 +273,7 @@ def _check_meta(meta: dict[str, Any], path: Path, zoo: str | Path | None) -> Non
         text("zoo", meta.get("zoo"))
 
 
-def _build(meta: dict[str, Any], tensors: dict[str, th.Tensor], zoo: str | Path | None) -> Target:
+def _build(meta: dict[str, Any], tensors: dict[str, th.Tensor], zoo: str | Path | None, trust_code: bool) -> Target:
     family = get_family(meta["env"])
     cfg = resolve(family, meta["hyperparameters"])
     method = meta["method"]
@@ -283,7 +286,7 @@ def _build(meta: dict[str, Any], tensors: dict[str, th.Tensor], zoo: str | Path 
             mean.shape == var.shape == obs_space.shape and bool((var >= 0).all())):
         raise ValueError("obs_norm.mean and obs_norm.var are not the observation's statistics")
     if method != "mlp":
-        sources = rebuild(meta["sources"], Zoo(zoo if zoo is not None else meta["zoo"]), family)
+        sources = rebuild(meta["sources"], Zoo(zoo if zoo is not None else meta["zoo"]), family, trust_code)
         bank = SourceBank([src.actor for src in sources])
         obs_space = SourceActions.spaces(obs_space, act_space, bank)
     kwargs: dict[str, Any] = {"net_arch": list(cfg.net_arch), "activation_fn": ACTIVATIONS[cfg.activation]}

@@ -449,7 +449,7 @@ def train_into(job: TransferJob, work: Path, report: ProgressFn) -> dict[str, An
         bank = None
         if job.method != "mlp":
             bank = SourceBank(job.payload if job.payload is not None else
-                              [s.actor for s in rebuild(config["sources"], Zoo(job.zoo), family)])
+                              [s.actor for s in rebuild(config["sources"], Zoo(job.zoo), family, trust_code=True)])
         venv = make_venv(family, inst.params, cfg, job.seed, bank, physics=inst.physics)
         model = build_model(cfg, venv, job.seed, job.method)
         extra = []

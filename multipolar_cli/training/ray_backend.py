@@ -101,7 +101,7 @@ def train_run(index: int, job: Any, payload: list, tracker: Any, threads: int, v
         if job.method != "mlp":  # MLP sources from the driver; controllers imported here, their hash checked
             family = get_family(job.family)
             it = iter(sources)
-            job.payload = [next(it) if p is not None else rebuild([rec], Zoo(job.zoo), family)[0].actor
+            job.payload = [next(it) if p is not None else rebuild([rec], Zoo(job.zoo), family, trust_code=True)[0].actor
                            for p, rec in zip(payload, job.source_records, strict=True)]
 
         def report(steps: int, mean_return: float | None) -> None:
@@ -160,7 +160,7 @@ def _resolve_payloads(ray: Any, jobs: Sequence[Any], todo: list[int]) -> tuple[d
             for rec in job.source_records:
                 key = (job.zoo, rec.get("kind", "zoo"), rec.get("pinned", rec["id"]), rec["content_hash"])
                 if key not in stored:  # resolved again, its content hash checked, as a local worker would
-                    actor = rebuild([rec], Zoo(job.zoo), get_family(job.family))[0].actor
+                    actor = rebuild([rec], Zoo(job.zoo), get_family(job.family), trust_code=True)[0].actor
                     stored[key] = ray.put(actor) if isinstance(actor, SourceActor) else None
                 refs.append(stored[key])
         except UserError as e:

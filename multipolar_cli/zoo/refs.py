@@ -118,14 +118,40 @@ def resolve_all(refs: list[str], zoo: Zoo | None = None, family: Any = None) -> 
     return out
 
 
-def rebuild(records: list[dict[str, Any]], zoo: Zoo, family: Any) -> list[Source]:
+CODE_REFS = ("py:", "plugin:")  # references that import code
+
+
+class CodeSourceRefused(UserError):
+    """A recorded source is code, and the caller did not say it trusts the record."""
+
+    def __init__(self, source_id: str, ref: str):
+        self.source_id, self.ref = source_id, ref
+        super().__init__(f"source {source_id} of this run is Python code ({ref}): loading it imports that module, "
+                         f"which runs its code; pass --trust-code (trust_code=True in Python) if you made this run "
+                         f"or trust who did")
+
+
+def _recorded_ref(r: dict[str, Any]) -> str:
+    return r["id"] if r.get("kind", "zoo") == "zoo" else r["pinned"]  # runs of multipolar 0.1: zoo ids only
+
+
+def rebuild(records: list[dict[str, Any]], zoo: Zoo, family: Any, trust_code: bool = False) -> list[Source]:
     """The sources a run recorded (`Source.record()`), resolved again from their pinned references;
     each must still have the content hash the run was trained with. Zoo ids resolve in `zoo` (the
-    run's own zoo, or the one a user points at)."""
+    run's own zoo, or the one a user points at).
+
+    A record is data, and its hash has no key: anyone can write one that names any importable module.
+    So code sources (py:, plugin:) are imported only with `trust_code`, checked for all records before
+    any is resolved."""
+    if not trust_code:
+        for r in records:
+            ref = _recorded_ref(r)
+            if ref.strip().startswith(CODE_REFS):
+                given = r.get("ref", ref)
+                raise CodeSourceRefused(r["id"], ref if given == ref else f"{given}, imported as {ref}")
     out = []
     for r in records:
-        kind = r.get("kind", "zoo")  # runs of multipolar 0.1 recorded zoo ids only
-        ref = r["id"] if kind == "zoo" else r["pinned"]
+        ref = _recorded_ref(r)
         try:
             found = resolve(ref, zoo, family)
         except UserError as e:
