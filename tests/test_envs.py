@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import warnings
 
 import numpy as np
@@ -83,3 +84,7 @@ def test_bad_params_are_user_errors():
         family.make({"length": 1.0})
     with pytest.raises(UserError, match="admissible"):
         family.make({**midpoint(family), "pole_mass": -1.0})
+    # any caller's value that is not a float (an int past float's range, as JSON allows) is one line
+    for bad in (10**400, "0.5", None, True, math.nan):
+        with pytest.raises(UserError, match="length: value .* is not a finite number"):
+            family.check_params({**midpoint(family), "length": bad})

@@ -108,7 +108,14 @@ class EnvFamily:
                 + (f"; unknown {', '.join(sorted(extra))}" if extra else "")
             )
         for p in self.params:
-            check_value(p, float(params[p.name]))
+            v = params[p.name]
+            try:  # an int past float's range (JSON has no limit), a string, None: each a user's value
+                value = float(v) if not isinstance(v, (bool, str)) else math.nan
+            except (OverflowError, TypeError, ValueError):
+                value = math.nan
+            if not math.isfinite(value):
+                raise UserError(f"{p.name}: value {str(v)[:40]!r} is not a finite number")
+            check_value(p, value)
 
     def make(self, params: Mapping[str, float], physics: str = DEFAULT_PHYSICS, **kwargs: Any) -> gym.Env:
         """A new, independent env instance with these parameters applied (under `physics`)."""
