@@ -314,8 +314,7 @@ def _checked_listing(repo_id: str, revision: str | None, patterns: Sequence[str]
 def _download(repo_id: str, revision: str | None, sha: str, name: str, size: int) -> str:
     """One file into the Hub cache, its download stopped as soon as more than `size` bytes arrive (huggingface_hub
     would take whatever the server sends and compare only at the end)."""
-    from huggingface_hub import constants, hf_hub_download
-    from huggingface_hub.file_download import repo_folder_name
+    from huggingface_hub import hf_hub_download
     from huggingface_hub.utils.tqdm import tqdm
 
     class Capped(tqdm):
@@ -328,13 +327,9 @@ def _download(repo_id: str, revision: str | None, sha: str, name: str, size: int
                                 f"{name}; the download was stopped")
             return super().update(n)
 
-    try:
-        return hf_hub_download(repo_id, name, revision=revision, tqdm_class=Capped)
-    except UserError:  # the partial file would only be resumed (and grow) by the next pull: remove it
-        blobs = Path(constants.HF_HUB_CACHE) / repo_folder_name(repo_id=repo_id, repo_type="model") / "blobs"
-        for part in blobs.glob("*.incomplete"):
-            part.unlink(missing_ok=True)
-        raise
+    # the partial file goes with the error: huggingface_hub (>= 1.23, our floor) writes each download to a
+    # name of its own and removes it on failure, leaving a concurrent pull's partial files alone
+    return hf_hub_download(repo_id, name, revision=revision, tqdm_class=Capped)
 
 
 def _cached_tree(repo_id: str, commit: str) -> list:
