@@ -3,7 +3,11 @@ fails with its reason in one line, not a traceback."""
 
 from __future__ import annotations
 
+import warnings
+
 import pytest
+
+from multipolar_cli.training.jobs import HELD_WARNINGS, _runtime_warnings_held
 
 from tests.conftest import run_cli
 
@@ -24,8 +28,21 @@ def test_a_simulation_out_of_range_fails_with_its_reason(tmp_path, family, range
         args += ["--range", r]
     run_cli(*args, check=True)
     proc = run_cli("transfer", "--instances", str(inst), "--target", "0", "--method", "mlp", "--timesteps",
-                   str(steps), "--runs", str(tmp_path / "runs"), env={"COLUMNS": "1000"})
+                   str(steps), "--runs", str(tmp_path / "runs"), env={"COLUMNS": "1000", "PYTHONWARNINGS": "default"})
     assert proc.returncode == 1  # a run failed, with its reason
     assert "Traceback" not in proc.stderr + proc.stdout
+    assert "RuntimeWarning" not in proc.stderr + proc.stdout  # NumPy's overflow warnings say it before, in 2 lines
     failed = [line for line in (proc.stderr + proc.stdout).splitlines() if line.startswith("failed ")]
     assert len(failed) == 1 and reason in failed[0] and "status failed" in failed[0], proc.stderr + proc.stdout
+
+
+def test_runtime_warnings_of_a_run_are_shown_after_it_and_others_at_once():
+    """A run that does not fail for them still shows them, once it is over; a bounded number."""
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        with _runtime_warnings_held():
+            for _ in range(HELD_WARNINGS + 50):
+                warnings.warn("overflow encountered", RuntimeWarning)
+            warnings.warn("a deprecation", DeprecationWarning)
+            assert [str(w.message) for w in seen] == ["a deprecation"]
+        assert len(seen) == 1 + HELD_WARNINGS and str(seen[-1].message) == "overflow encountered"

@@ -10,7 +10,9 @@ import platform
 import shutil
 import time
 import uuid
-from collections.abc import Callable, Sequence
+import warnings
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -131,10 +133,46 @@ def deterministic_actor(model: BaseAlgorithm, cfg: TrainConfig) -> SourceActor:
     )
 
 
+HELD_WARNINGS = 100  # a bound on what `_runtime_warnings_held` keeps (a filter "always" repeats them per step)
+
+
+@contextmanager
+def _runtime_warnings_held() -> Iterator[list]:
+    """RuntimeWarnings (NumPy's "overflow encountered in cast" from an env out of range, ...) kept back
+    and shown when the block ends, unless it empties the list: a failure that names its reason in one
+    line drops them, as they say the same thing first. Other warnings are shown as they come."""
+    held: list = []
+    with warnings.catch_warnings():  # restores showwarning, as the filters
+        show = warnings.showwarning
+
+        def hold(message, category, filename, lineno, file=None, line=None):
+            if not issubclass(category, RuntimeWarning):
+                show(message, category, filename, lineno, file, line)
+            elif len(held) < HELD_WARNINGS:
+                held.append((message, category, filename, lineno, file, line))
+
+        warnings.showwarning = hold
+        try:
+            yield held
+        finally:
+            warnings.showwarning = show
+            for w in held:
+                show(*w)
+
+
 def _learn(model: BaseAlgorithm, timesteps: int, report: ProgressFn, extra: Sequence = ()) -> EpisodeLog:
     """Train; a run whose weights turn NaN/inf, or whose policy cannot even be evaluated any more
     (torch refuses NaN parameters: SB3's MlpPolicy's distributions check them, and sampling from NaN
     probabilities fails), ends with `UserError("diverged ...")`."""
+    with _runtime_warnings_held() as held:
+        try:
+            return _learn_checked(model, timesteps, report, extra)
+        except UserError:  # its line says why: the env's overflow warnings before it would only repeat that
+            held.clear()
+            raise
+
+
+def _learn_checked(model: BaseAlgorithm, timesteps: int, report: ProgressFn, extra: Sequence) -> EpisodeLog:
     episodes = EpisodeLog()
     try:
         model.learn(total_timesteps=timesteps, callback=[episodes, Progress(report, episodes), FiniteWeights(),
