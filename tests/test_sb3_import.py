@@ -24,7 +24,7 @@ from torch import nn
 
 from multipolar_cli.envs import get_family, instances
 from multipolar_cli.errors import UserError
-from multipolar_cli.zoo.sb3 import SafeUnpickler, find_vecnormalize, load_sb3, read_sb3_zip, read_vecnormalize
+from multipolar_cli.zoo.sb3 import ALLOWED_GLOBALS, SafeUnpickler, find_vecnormalize, load_sb3, read_sb3_zip, read_vecnormalize
 from multipolar_cli.zoo.sources import SourceBank
 from multipolar_cli.zoo.store import load_source
 from tests.conftest import run_cli
@@ -370,3 +370,20 @@ def test_a_refusal_quotes_no_more_of_the_pickle_than_a_line(tmp_path):
         with pytest.raises(UserError, match=phrase) as e:
             read_vecnormalize(tmp_path / name)
         assert len(str(e.value)) < 300
+
+
+def test_a_pickle_cannot_change_the_stand_ins_of_later_loads(tmp_path):
+    """A BUILD on a global sets attributes on it (slot state on a class, a function's __dict__): each load
+    gets stand-ins of its own, so the next file is read by the same allow-list as the first."""
+    state = b"N}X\x07\x00\x00\x00plantedK\x01s\x86b"  # (None, {"planted": 1}): BUILD's slot state, set with setattr
+    blob = b"\x80\x02" + b"".join(b"c" + m + b"\n" + n + b"\n" + state + b"0" for m, n in (
+        (b"numpy", b"ndarray"), (b"numpy", b"dtype"), (b"numpy._core.multiarray", b"_reconstruct"))) + b"N."
+    (tmp_path / "p.pkl").write_bytes(blob)
+    with pytest.raises(UserError, match="holds a NoneType"):
+        read_vecnormalize(tmp_path / "p.pkl")
+    assert not any(hasattr(v, "planted") for v in ALLOWED_GLOBALS.values())
+    family = get_family("cartpole")
+    venv = VecNormalize(DummyVecEnv([lambda: family.make(family.default_params())]))
+    venv.reset()
+    (tmp_path / "real.pkl").write_bytes(pickle.dumps(venv))
+    np.testing.assert_array_equal(read_vecnormalize(tmp_path / "real.pkl").mean, venv.obs_rms.mean)

@@ -279,7 +279,7 @@ def _checked_dtype(dtype: Any) -> np.dtype:
 def _reconstruct(cls: Any, shape: Any, typecode: Any) -> np.ndarray:
     # ndarray.__reduce__ always writes _reconstruct(ndarray, (0,), b'b'); the BUILD that follows
     # (ndarray.__setstate__) fills it from raw bytes of a dtype only `_dtype` can have made
-    if cls is not _NDArray or shape != (0,) or typecode != b"b":
+    if not (isinstance(cls, type) and issubclass(cls, _NDArray)) or shape != (0,) or typecode != b"b":
         raise pickle.UnpicklingError("an array reconstruction that numpy does not write")
     return np.ndarray.__new__(np.ndarray, (0,), np.uint8)
 
@@ -333,16 +333,35 @@ def _allowed_globals() -> dict[tuple[str, str], Any]:
 ALLOWED_GLOBALS = _allowed_globals()
 
 
+def _copy_of(allowed: Any) -> Any:
+    """A stand-in of one load's own: a subclass of a stand-in class, a wrapper of a function."""
+    if isinstance(allowed, type):
+        return type(allowed.__name__, (allowed,), {"__module__": allowed.__module__})
+
+    def call(*args: Any, **kwargs: Any) -> Any:
+        return allowed(*args, **kwargs)
+
+    return call
+
+
 class SafeUnpickler(pickle.Unpickler):
     """Resolves only the globals of `ALLOWED_GLOBALS`, to stand-ins: no class or function from the
-    file's own choosing is ever looked up, so loading cannot run code."""
+    file's own choosing is ever looked up, so loading cannot run code. Each load gets copies of its
+    own, as a BUILD on a global sets attributes on it (a class's slot state, a function's __dict__):
+    on the shared stand-ins they would last for the rest of the process, for every later load."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._copies: dict[tuple[str, str], Any] = {}
 
     def find_class(self, module: str, name: str) -> Any:
-        try:
-            return ALLOWED_GLOBALS[(module, name)]
-        except KeyError:
+        key = (module, name)
+        if key not in ALLOWED_GLOBALS:
             raise pickle.UnpicklingError(f"it asks for {module[:64]}.{name[:64]}, which no VecNormalize file needs "
-                                         "(loading it could run code)") from None
+                                         "(loading it could run code)")
+        if key not in self._copies:
+            self._copies[key] = _copy_of(ALLOWED_GLOBALS[key])
+        return self._copies[key]
 
     def persistent_load(self, pid: Any) -> Any:
         raise pickle.UnpicklingError("it refers to persistent objects")
