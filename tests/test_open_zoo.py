@@ -64,5 +64,5 @@ def test_one_sources_list_of_every_kind_trains_to_a_report(tiny_zoo, tmp_path, h
     assert json.loads(report.stdout)[0]["K"] == 4
     # later, with no Hub reachable: the run rebuilds its sources from the cache at the pinned commits
     hub.stop()
-    offline = cli({**env, "HF_HUB_OFFLINE": "1"}, "evaluate", str(run), "--episodes", "1")
+    offline = cli({**env, "HF_HUB_OFFLINE": "1"}, "evaluate", str(run), "--episodes", "1", "--trust-code")
     assert offline.returncode == 0, offline.stderr
