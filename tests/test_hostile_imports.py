@@ -106,14 +106,14 @@ def add_tensors(**new):
 
 # name: (edit, what the one-line refusal says)
 CASES = {
-    "sources of strings": (set_key("sources", value=["x"]), "sources[0] is a string, not an object"),
-    "obs_norm a string": (set_key("obs_norm", value="x"), "obs_norm is a string, not an object or null"),
+    "sources of strings": (set_key("sources", value=["x"]), "sources[0] is 'x', not an object"),
+    "obs_norm a string": (set_key("obs_norm", value="x"), "obs_norm is 'x', not an object or null"),
     "sources an object": (set_key("sources", value={}), "sources is an object, not a list"),
     "content_hash a number": (first_source(content_hash=5), "sources[0].content_hash is 5, not a string"),
     "no pinned reference": (first_source(kind="file", pinned=None), "sources[0].pinned is null, not a string"),
     "id with a newline": (first_source(id="src-0\nsrc-1"), "sources[0].id holds control characters"),
     "id not an id": (first_source(id="../Src"), "sources[0].id '../Src' is not a valid id"),
-    "target a string": (set_key("target", value="x"), "target is a string, not an object"),
+    "target a string": (set_key("target", value="x"), "target is 'x', not an object"),
     "params a list": (set_key("target", "params", value=[1.0]), "target.params is a list, not an object"),
     "param NaN": (set_key("target", "params", "length", value=math.nan), "target.params.length is nan, not a"),
     "param a boolean": (set_key("target", "params", "length", value=True), "target.params.length is a boolean"),
@@ -171,11 +171,11 @@ def test_cli_export_and_evaluate_refuse_a_tampered_run_in_one_line(run, tmp_path
     sources = tampered(run, tmp_path / "sources", set_key("sources", value=["x"]))
     out = tmp_path / "x.onnx"
     assert_user_error(run_cli("export", str(sources), "-o", str(out)),
-                      f"{sources / 'policy.safetensors'}: malformed metadata, sources[0] is a string")
+                      f"{sources / 'policy.safetensors'}: malformed metadata, sources[0] is 'x'")
     assert not out.exists()
     norm = tampered(run, tmp_path / "norm", set_key("obs_norm", value="x"))
     assert_user_error(run_cli("evaluate", str(norm), "--episodes", "1"),
-                      f"{norm / 'policy.safetensors'}: malformed metadata, obs_norm is a string")
+                      f"{norm / 'policy.safetensors'}: malformed metadata, obs_norm is 'x'")
 
 
 def test_a_run_naming_code_imports_it_only_with_trust_code(run, tmp_path):

@@ -28,7 +28,7 @@ from stable_baselines3.sac.policies import Actor, SACPolicy
 
 from multipolar_cli.training.config import ACTIVATIONS, resolve
 from multipolar_cli.envs import DEFAULT_PHYSICS, EnvFamily, get_family
-from multipolar_cli.errors import UserError
+from multipolar_cli.errors import UserError, described
 from multipolar_cli.training.heads import ALL_METHODS, PRE_TANH_LIMIT, MultipolarHead
 from multipolar_cli.training.policies import MultipolarPolicy, MultipolarSACPolicy
 from multipolar_cli.zoo.sources import SourceActions, SourceBank, normalize_obs
@@ -217,16 +217,11 @@ def _finite(v: Any) -> bool:
         return False
 
 
-def _kind(v: Any) -> str:
-    return {dict: "an object", list: "a list", str: "a string", bool: "a boolean", type(None): "null"}.get(
-        type(v), f"{v!r:.24}")
-
-
 def _check_meta(meta: dict[str, Any], path: Path, zoo: str | Path | None) -> None:
     """The structure of every field `_build` and `Target` read: the hash is not keyed, so an edited
     and re-hashed file reaches here with any JSON in them."""
     def bad(field: str, expected: str, v: Any) -> UserError:
-        return UserError(f"{path}: malformed metadata, {field} is {_kind(v)}, not {expected}")
+        return UserError(f"{path}: malformed metadata, {field} is {described(v)}, not {expected}")
 
     def text(field: str, v: Any) -> None:
         if not isinstance(v, str):

@@ -20,7 +20,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from safetensors import SafetensorError, safe_open
 
-from multipolar_cli.errors import UserError
+from multipolar_cli.errors import UserError, described
 from multipolar_cli.fileio import load_json
 
 # = multipolar_cli.envs.DEFAULT_PHYSICS, not imported from there: that would import gymnasium
@@ -274,17 +274,8 @@ def _checked(keys: dict[str, Any], file: str) -> dict[str, Any]:
         if value is None and key in _OPTIONAL:
             continue
         if not (_is_int(value) if kind is _COUNT else isinstance(value, str) and (value or kind is _TEXT)):
-            raise _Skip("invalid run metadata", f"{file}: {key} is {_shown(value)}, expected {kind}")
+            raise _Skip("invalid run metadata", f"{file}: {key} is {described(value)}, expected {kind}")
     return keys
-
-
-def _shown(value: Any) -> str:
-    """A JSON value in a skip reason: short, and no repr of a deep or huge one."""
-    if value is None or isinstance(value, (bool, float)) or (isinstance(value, int) and abs(value) < 10**30):
-        return repr(value)
-    if isinstance(value, str):
-        return repr(value[:40]) + ("..." if len(value) > 40 else "")
-    return {list: "an array", dict: "an object", int: "a huge integer"}.get(type(value), type(value).__name__)
 
 
 def _read_binary(run_dir: str) -> tuple[Run, int | None]:

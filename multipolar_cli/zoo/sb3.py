@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from multipolar_cli.envs.base import DEFAULT_PHYSICS, EnvFamily
-from multipolar_cli.errors import UserError
+from multipolar_cli.errors import UserError, described
 from multipolar_cli.zoo.sources import SourceActor
 
 # SB3's default `activation_fn` per policy (policies.py, sac/td3/dqn policies.py)
@@ -255,13 +255,7 @@ _NUMERIC_KINDS = "biuf"  # bool, int, uint, float: no object, void/structured, s
 
 
 def _describe(v: Any) -> str:
-    """A pickle's own value in a message: never its whole repr, which a list of references to one large
-    string makes gigabytes long."""
-    if isinstance(v, str):
-        return repr(v[:40]) + ("..." if len(v) > 40 else "")
-    if isinstance(v, np.dtype) and v.names is None:
-        return str(v)
-    return f"a {type(v).__name__}"
+    return str(v) if isinstance(v, np.dtype) and v.names is None else described(v)
 
 
 def _dtype(name: Any, align: Any = False, copy: Any = True) -> np.dtype:
