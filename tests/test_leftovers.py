@@ -10,6 +10,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from multipolar_cli.fileio import OWNER_FILE, STALE_TMP_SECONDS, leftovers, make_owned_dir, owner_record
 from tests.conftest import run_cli
 
@@ -118,3 +120,31 @@ def test_upgrade_and_clean_pass_over_fifos_under_our_file_names(tmp_path):
         assert proc.returncode == 0, proc.stderr
     assert "0 file(s) upgraded" in subprocess.run([sys.executable, "-m", "multipolar_cli", "upgrade", str(tmp_path)],
                                                  capture_output=True, text=True, timeout=120).stderr
+
+
+def _unremovable(folder: Path):
+    """Make `folder` impossible to remove for this process, for real: an immutable file inside it as root
+    (who can remove anything else), a read-only folder otherwise. Returns the undo, or None if neither works."""
+    inner = folder / "kept"
+    inner.write_text("x")
+    if os.geteuid() == 0:
+        if subprocess.run(["chattr", "+i", str(inner)], capture_output=True).returncode != 0:
+            return None
+        return lambda: subprocess.run(["chattr", "-i", str(inner)], check=True)
+    folder.chmod(0o500)
+    return lambda: folder.chmod(0o700)
+
+
+def test_clean_names_what_it_could_not_remove_and_exits_1(tmp_path):
+    stuck = owned(tmp_path / "a.partial-00000011", pid=dead_pid())
+    dead = owned(tmp_path / "b.partial-00000012", pid=dead_pid())
+    undo = _unremovable(stuck)
+    if undo is None:
+        pytest.skip("no way to make a folder unremovable here (chattr refused)")
+    try:
+        proc = run_cli("clean", str(tmp_path))
+        assert proc.returncode == 1, proc.stderr
+        assert f"could not remove {stuck}" in proc.stderr and "removed 1 leftover(s)" in proc.stderr, proc.stderr
+        assert stuck.exists() and not dead.exists()
+    finally:
+        undo()
