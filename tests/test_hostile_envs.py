@@ -1,5 +1,5 @@
-"""Instances that validation admits (physically possible) but a simulator cannot survive: the run
-fails with its reason in one line, not a traceback."""
+"""Instances a simulator cannot survive: `sample-envs` refuses ranges that reach them, in one line, and an
+instances file written by other means fails its run with the reason in one line, not a traceback."""
 
 from __future__ import annotations
 
@@ -7,9 +7,21 @@ import warnings
 
 import pytest
 
+from multipolar_cli.envs import get_family
+from multipolar_cli.envs.instances import Instance, InstanceSet, Range, parse_range, write
 from multipolar_cli.training.jobs import HELD_WARNINGS, _runtime_warnings_held
 
 from tests.conftest import run_cli
+
+
+def written_by_hand(path, family: str, ranges: list[str]) -> None:
+    """An instances file of one instance, every parameter mid-range but those `ranges` pin (low = high)."""
+    fam = get_family(family)
+    params = {p.name: (p.low + p.high) / 2 for p in fam.params}
+    params.update({n: lo for n, lo, _ in map(parse_range, ranges)})
+    spans = {**fam.default_ranges(), **{n: (lo, hi) for n, lo, hi in map(parse_range, ranges)}}
+    write(InstanceSet(family=family, seed=0, ranges={k: Range(low=lo, high=hi) for k, (lo, hi) in spans.items()},
+                      instances=[Instance(id=0, params=params)]), path)
 
 
 @pytest.mark.parametrize("family,ranges,steps,reason", [
@@ -26,7 +38,10 @@ def test_a_simulation_out_of_range_fails_with_its_reason(tmp_path, family, range
     args = ["sample-envs", family, "-n", "1", "--seed", "0", "-o", str(inst)]
     for r in ranges:
         args += ["--range", r]
-    run_cli(*args, check=True)
+    refused = run_cli(*args)
+    assert refused.returncode == 2 and "no run could train there" in refused.stderr and not inst.exists()
+    assert len(refused.stderr.strip().splitlines()) == 1, refused.stderr
+    written_by_hand(inst, family, ranges)  # as a user's own script might: the run is the last line of defence
     proc = run_cli("transfer", "--instances", str(inst), "--target", "0", "--method", "mlp", "--timesteps",
                    str(steps), "--runs", str(tmp_path / "runs"), env={"COLUMNS": "1000", "PYTHONWARNINGS": "default"})
     assert proc.returncode == 1  # a run failed, with its reason
@@ -46,3 +61,20 @@ def test_runtime_warnings_of_a_run_are_shown_after_it_and_others_at_once():
             warnings.warn("a deprecation", DeprecationWarning)
             assert [str(w.message) for w in seen] == ["a deprecation"]
         assert len(seen) == 1 + HELD_WARNINGS and str(seen[-1].message) == "overflow encountered"
+
+
+@pytest.mark.parametrize("ranges,fragment", [
+    # either alone simulates (the other at its range's middle, 0.5 kg); both at their lows do not
+    (["cart_mass=1e-300:1", "pole_mass=1e-300:1"], "at pole_mass=1e-300, cart_mass=1e-300 (the other parameters"),
+    (["length=0.5:1e300"], "at length=1e+300 (the other parameters mid-range) the simulation gives NaN or infinite"),
+])
+def test_sample_envs_probes_the_ends_of_a_users_ranges(tmp_path, ranges, fragment):
+    out = tmp_path / "inst.json"
+    args = [a for r in ranges for a in ("--range", r)]
+    proc = run_cli("sample-envs", "cartpole", "-n", "4", "-o", str(out), *args, env={"PYTHONWARNINGS": "default"})
+    assert proc.returncode == 2 and fragment in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and not out.exists(), proc.stderr
+    # wide ranges a simulator survives are written as before (the paper's need no probe at all)
+    run_cli("sample-envs", "cartpole", "-n", "4", "-o", str(out), "--range", "length=0.05:30",
+            "--range", "cart_mass=0.01:100", check=True)
+    assert out.exists()

@@ -12,6 +12,8 @@ parameters steps in between still replays it (instances share no state, e.g. cla
 
 from __future__ import annotations
 
+import math
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -214,3 +216,66 @@ def _preset_error(family: EnvFamily) -> str | None:
     except UserError as e:
         return str(e)
     return None
+
+
+# ----------------------------------------------------------------------------------------------
+# Can an instance be simulated at all? (user ranges, before `sample-envs` writes them)
+
+PROBE_STEPS = 300  # per probed instance, reset when an episode ends
+
+
+def simulation_fault(family: EnvFamily, params: Mapping[str, float], physics: str = DEFAULT_PHYSICS,
+                     steps: int = PROBE_STEPS, seed: int = 0) -> str | None:
+    """Why an instance cannot be simulated, or None: `steps` steps of seeded random actions, failing on
+    NaN or infinite observations or rewards, or on the simulator raising (Box2D refusing a degenerate
+    body). A training run would fail the same way, later and with less said."""
+    env = None
+    with warnings.catch_warnings(), np.errstate(all="ignore"):
+        warnings.simplefilter("ignore", RuntimeWarning)  # NumPy's overflow warnings: their result is checked
+        try:
+            env = family.make(params, physics)
+            plan = ActionPlan.draw(env.action_space, steps, seed)
+            obs, _ = env.reset(seed=seed)
+            for i in range(steps + 1):
+                if not np.all(np.isfinite(_flat(env, obs))):
+                    return f"gives NaN or infinite observations after {i} steps"
+                if i == steps:
+                    return None
+                obs, reward, terminated, truncated, _ = env.step(plan.action(i, env.action_space))
+                if not math.isfinite(float(reward)):
+                    return f"gives a NaN or infinite reward after {i + 1} steps"
+                if terminated or truncated:
+                    obs, _ = env.reset()
+        except UserError:
+            raise
+        except Exception as e:  # noqa: BLE001 - the simulator's own refusal, whatever its type
+            first = str(e).splitlines()[0][:120] if str(e) else ""
+            return f"fails ({type(e).__name__}{': ' + first if first else ''})"
+        finally:
+            if env is not None:
+                env.close()
+    return None
+
+
+def probe_ranges(family: EnvFamily, ranges: Mapping[str, tuple[float, float]], names: Sequence[str],
+                 physics: str = DEFAULT_PHYSICS) -> None:
+    """Refuse user-given ranges (`names`) at whose ends the simulation fails: each at its low and at its
+    high bound with the other parameters mid-range, then all of them at their low and all at their high
+    bounds (two tiny masses fail together, not apart). The corners, not every instance between them:
+    the paper's ranges need no probe, and a run still fails with its reason."""
+    mid = {p.name: ranges[p.name][0] / 2 + ranges[p.name][1] / 2 for p in family.params}  # no overflow
+    changes = [{n: ranges[n][end]} for n in names for end in (0, 1)]
+    if len(names) > 1:
+        changes += [{n: ranges[n][end] for n in names} for end in (0, 1)]
+    tried: set[tuple] = set()
+    for change in changes:
+        params = {**mid, **change}
+        key = tuple(params.values())
+        if key in tried:
+            continue
+        tried.add(key)
+        why = simulation_fault(family, params, physics)
+        if why is not None:
+            where = ", ".join(f"{k}={v:g}" for k, v in change.items())
+            raise UserError(f"--range: at {where} (the other parameters mid-range) the simulation {why} under "
+                            f"seeded random actions: no run could train there; narrow the range")

@@ -118,6 +118,12 @@ def sample(family_name: str, n: int, seed: int, overrides: Sequence[str] = (),
         if not low <= high:
             raise UserError(f"invalid range {text!r}: low bound must not exceed high bound")
         ranges[name] = (low, high)
+    paper = family.default_ranges()
+    given = [p.name for p in family.params if ranges[p.name] != paper[p.name]]
+    if given:  # the family's own ranges are its author's to vouch for; a user's may reach where nothing can
+        from multipolar_cli.envs.check import probe_ranges
+
+        probe_ranges(family, ranges, given, physics)
     rng = np.random.default_rng(seed)
     # One column per parameter, in table order: adding instances (larger n) keeps the first ones.
     draws = rng.uniform(size=(n, len(family.params)))
