@@ -372,16 +372,23 @@ def test_a_refusal_quotes_no_more_of_the_pickle_than_a_line(tmp_path):
         assert len(str(e.value)) < 300
 
 
-def test_a_pickle_cannot_change_the_stand_ins_of_later_loads(tmp_path):
-    """A BUILD on a global sets attributes on it (slot state on a class, a function's __dict__): each load
-    gets stand-ins of its own, so the next file is read by the same allow-list as the first."""
-    state = b"N}X\x07\x00\x00\x00plantedK\x01s\x86b"  # (None, {"planted": 1}): BUILD's slot state, set with setattr
-    blob = b"\x80\x02" + b"".join(b"c" + m + b"\n" + n + b"\n" + state + b"0" for m, n in (
-        (b"numpy", b"ndarray"), (b"numpy", b"dtype"), (b"numpy._core.multiarray", b"_reconstruct"))) + b"N."
-    (tmp_path / "p.pkl").write_bytes(blob)
-    with pytest.raises(UserError, match="holds a NoneType"):
-        read_vecnormalize(tmp_path / "p.pkl")
-    assert not any(hasattr(v, "planted") for v in ALLOWED_GLOBALS.values())
+@pytest.mark.parametrize("module,name,refusal", [
+    (b"numpy", b"ndarray", "refused, it sets an attribute of _NDArray"),
+    (b"numpy", b"dtype", "refused, it sets an attribute of _dtype"),
+    (b"numpy._core.multiarray", b"_reconstruct", "refused, it sets an attribute of _reconstruct"),
+    (b"stable_baselines3.common.vec_env.vec_normalize", b"VecNormalize", "not a readable pickle"),  # its __setstate__
+])
+def test_a_pickle_cannot_change_the_stand_ins_of_later_loads(tmp_path, module, name, refusal):
+    """A BUILD on a global sets attributes on it (slot state with setattr; a function's __dict__): the
+    stand-ins are frozen, so the next file is read by the same allow-list as the first."""
+    messages = []
+    for state in (b"N}X\x07\x00\x00\x00plantedK\x01s\x86b", b"}X\x07\x00\x00\x00plantedK\x01sb"):  # slots; dict
+        (tmp_path / "p.pkl").write_bytes(b"\x80\x02c" + module + b"\n" + name + b"\n" + state + b".")
+        with pytest.raises(UserError, match="VecNormalize file p.pkl: ") as e:
+            read_vecnormalize(tmp_path / "p.pkl")
+        messages.append(str(e.value))
+        assert not any(hasattr(v, "planted") for v in ALLOWED_GLOBALS.values())
+    assert refusal in messages[0] and all("\n" not in m for m in messages), messages
     family = get_family("cartpole")
     venv = VecNormalize(DummyVecEnv([lambda: family.make(family.default_params())]))
     venv.reset()

@@ -33,6 +33,7 @@ import re
 import struct
 import warnings
 import zipfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -202,7 +203,18 @@ def read_sb3_zip(path: str | Path) -> SB3Zip:
 # VecNormalize statistics, through an allow-list unpickler
 
 
-class _Record:
+class _Frozen(type):
+    """The type of the stand-in classes: a BUILD on a class itself sets its slot state with setattr,
+    which would change the stand-in for every later load. Refused."""
+
+    def __setattr__(cls, name: str, value: Any) -> None:
+        raise pickle.UnpicklingError(f"it sets an attribute of {cls.__name__}")
+
+    def __delattr__(cls, name: str) -> None:
+        raise pickle.UnpicklingError(f"it deletes an attribute of {cls.__name__}")
+
+
+class _Record(metaclass=_Frozen):
     """A pickled object's state as a plain attribute bag, standing in for the class it names:
     nothing of that class (its __init__, __setstate__, properties) ever runs."""
 
@@ -237,7 +249,7 @@ class _SpaceState(_Record):
     kind = "gym space"
 
 
-class _Opaque:
+class _Opaque(metaclass=_Frozen):
     """A random generator's pickled state (a space that was sampled): accepted and ignored."""
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
@@ -247,8 +259,24 @@ class _Opaque:
         pass
 
 
-class _NDArray:
+class _NDArray(metaclass=_Frozen):
     """Stands for `numpy.ndarray` as the argument of `_reconstruct`; never constructs anything."""
+
+
+class _Function(metaclass=_Frozen):
+    """A stand-in function: a function's attributes (its __dict__, __defaults__) are a pickle's to set
+    with BUILD; this callable has none."""
+
+    __slots__ = ("_fn",)
+
+    def __init__(self, fn: Callable[..., Any]) -> None:
+        object.__setattr__(self, "_fn", fn)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise pickle.UnpicklingError(f"it sets an attribute of {self._fn.__name__}")
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        return self._fn(*args, **kwargs)
 
 
 _NUMERIC_KINDS = "biuf"  # bool, int, uint, float: no object, void/structured, string or datetime
@@ -273,7 +301,7 @@ def _checked_dtype(dtype: Any) -> np.dtype:
 def _reconstruct(cls: Any, shape: Any, typecode: Any) -> np.ndarray:
     # ndarray.__reduce__ always writes _reconstruct(ndarray, (0,), b'b'); the BUILD that follows
     # (ndarray.__setstate__) fills it from raw bytes of a dtype only `_dtype` can have made
-    if not (isinstance(cls, type) and issubclass(cls, _NDArray)) or shape != (0,) or typecode != b"b":
+    if cls is not _NDArray or shape != (0,) or typecode != b"b":
         raise pickle.UnpicklingError("an array reconstruction that numpy does not write")
     return np.ndarray.__new__(np.ndarray, (0,), np.uint8)
 
@@ -300,14 +328,14 @@ def _scalar(dtype: Any, data: Any) -> np.generic:
 def _allowed_globals() -> dict[tuple[str, str], Any]:
     allowed: dict[tuple[str, str], Any] = {
         ("numpy", "ndarray"): _NDArray,
-        ("numpy", "dtype"): _dtype,
+        ("numpy", "dtype"): _Function(_dtype),
         ("stable_baselines3.common.vec_env.vec_normalize", "VecNormalize"): _VecNormalizeState,
         ("stable_baselines3.common.running_mean_std", "RunningMeanStd"): _RunningMeanStdState,
     }
     for core in ("numpy.core", "numpy._core"):  # numpy 1.x and 2.x names
-        allowed[(f"{core}.multiarray", "_reconstruct")] = _reconstruct
-        allowed[(f"{core}.multiarray", "scalar")] = _scalar
-        allowed[(f"{core}.numeric", "_frombuffer")] = _frombuffer
+        allowed[(f"{core}.multiarray", "_reconstruct")] = _Function(_reconstruct)
+        allowed[(f"{core}.multiarray", "scalar")] = _Function(_scalar)
+        allowed[(f"{core}.numeric", "_frombuffer")] = _Function(_frombuffer)
     for pkg in ("gymnasium", "gym"):  # the env's spaces, pickled with VecNormalize
         for module, cls in (("box", "Box"), ("discrete", "Discrete"), ("multi_discrete", "MultiDiscrete"),
                             ("multi_binary", "MultiBinary"), ("dict", "Dict"), ("tuple", "Tuple")):
@@ -327,35 +355,17 @@ def _allowed_globals() -> dict[tuple[str, str], Any]:
 ALLOWED_GLOBALS = _allowed_globals()
 
 
-def _copy_of(allowed: Any) -> Any:
-    """A stand-in of one load's own: a subclass of a stand-in class, a wrapper of a function."""
-    if isinstance(allowed, type):
-        return type(allowed.__name__, (allowed,), {"__module__": allowed.__module__})
-
-    def call(*args: Any, **kwargs: Any) -> Any:
-        return allowed(*args, **kwargs)
-
-    return call
-
-
 class SafeUnpickler(pickle.Unpickler):
     """Resolves only the globals of `ALLOWED_GLOBALS`, to stand-ins: no class or function from the
-    file's own choosing is ever looked up, so loading cannot run code. Each load gets copies of its
-    own, as a BUILD on a global sets attributes on it (a class's slot state, a function's __dict__):
-    on the shared stand-ins they would last for the rest of the process, for every later load."""
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self._copies: dict[tuple[str, str], Any] = {}
+    file's own choosing is ever looked up, so loading cannot run code. The stand-ins are frozen
+    (`_Frozen`, `_Function`): no load can change them for the next."""
 
     def find_class(self, module: str, name: str) -> Any:
-        key = (module, name)
-        if key not in ALLOWED_GLOBALS:
+        try:
+            return ALLOWED_GLOBALS[(module, name)]
+        except KeyError:
             raise pickle.UnpicklingError(f"it asks for {module[:64]}.{name[:64]}, which no VecNormalize file needs "
-                                         "(loading it could run code)")
-        if key not in self._copies:
-            self._copies[key] = _copy_of(ALLOWED_GLOBALS[key])
-        return self._copies[key]
+                                         "(loading it could run code)") from None
 
     def persistent_load(self, pid: Any) -> Any:
         raise pickle.UnpicklingError("it refers to persistent objects")
