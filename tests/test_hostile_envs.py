@@ -66,7 +66,9 @@ def test_runtime_warnings_of_a_run_are_shown_after_it_and_others_at_once():
 @pytest.mark.parametrize("ranges,fragment", [
     # either alone simulates (the other at its range's middle, 0.5 kg); both at their lows do not
     (["cart_mass=1e-300:1", "pole_mass=1e-300:1"], "at pole_mass=1e-300, cart_mass=1e-300 (the other parameters"),
-    (["length=0.5:1e300"], "at length=1e+300 (the other parameters mid-range) the simulation gives NaN or infinite"),
+    (["length=0.5:1e300"], "at length=5e+299 (the middle of its range) the simulation gives NaN or infinite"),
+    # the middle of one range is what fails: named as such, not the other range's end
+    (["length=0.5:0.6", "gravity=9.8:1e300"], "at length=0.55, gravity=5e+299 (the middles of their ranges)"),
 ])
 def test_sample_envs_probes_the_ends_of_a_users_ranges(tmp_path, ranges, fragment):
     out = tmp_path / "inst.json"
@@ -78,3 +80,12 @@ def test_sample_envs_probes_the_ends_of_a_users_ranges(tmp_path, ranges, fragmen
     run_cli("sample-envs", "cartpole", "-n", "4", "-o", str(out), "--range", "length=0.05:30",
             "--range", "cart_mass=0.01:100", check=True)
     assert out.exists()
+
+
+def test_the_probe_is_one_line_on_a_pybullet_family_too(tmp_path):
+    """gymnasium's passive checker warns about such states (UserWarning, in colour) before the probe's verdict."""
+    out = tmp_path / "inst.json"
+    proc = run_cli("sample-envs", "hopper", "-n", "2", "-o", str(out), "--range", "leg_length=1e300:1e300",
+                   env={"PYTHONWARNINGS": "default"})
+    assert proc.returncode == 2 and "at leg_length=1e+300 (the middle of its range)" in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and not out.exists(), proc.stderr

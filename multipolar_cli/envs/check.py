@@ -231,7 +231,8 @@ def simulation_fault(family: EnvFamily, params: Mapping[str, float], physics: st
     body). A training run would fail the same way, later and with less said."""
     env = None
     with warnings.catch_warnings(), np.errstate(all="ignore"):
-        warnings.simplefilter("ignore", RuntimeWarning)  # NumPy's overflow warnings: their result is checked
+        # NumPy's overflow warnings (their result is checked), gymnasium's passive checker on odd states
+        warnings.simplefilter("ignore")
         try:
             env = family.make(params, physics)
             plan = ActionPlan.draw(env.action_space, steps, seed)
@@ -259,23 +260,29 @@ def simulation_fault(family: EnvFamily, params: Mapping[str, float], physics: st
 
 def probe_ranges(family: EnvFamily, ranges: Mapping[str, tuple[float, float]], names: Sequence[str],
                  physics: str = DEFAULT_PHYSICS) -> None:
-    """Refuse user-given ranges (`names`) at whose ends the simulation fails: each at its low and at its
-    high bound with the other parameters mid-range, then all of them at their low and all at their high
-    bounds (two tiny masses fail together, not apart). The corners, not every instance between them:
-    the paper's ranges need no probe, and a run still fails with its reason."""
+    """Refuse user-given ranges (`names`) where the simulation fails: all of them at their middles, then
+    each at its low and at its high bound with the others at their middles, then all at their lows and
+    all at their highs (two tiny masses fail together, not apart). Corners, not every instance between
+    them: the family's own ranges need no probe, and a run still fails with its reason."""
     mid = {p.name: ranges[p.name][0] / 2 + ranges[p.name][1] / 2 for p in family.params}  # no overflow
-    changes = [{n: ranges[n][end]} for n in names for end in (0, 1)]
+    changes = [{n: mid[n] for n in names}] + [{n: ranges[n][end]} for n in names for end in (0, 1)]
     if len(names) > 1:
         changes += [{n: ranges[n][end] for n in names} for end in (0, 1)]
     tried: set[tuple] = set()
-    for change in changes:
+    for i, change in enumerate(changes):
         params = {**mid, **change}
         key = tuple(params.values())
         if key in tried:
             continue
         tried.add(key)
         why = simulation_fault(family, params, physics)
-        if why is not None:
-            where = ", ".join(f"{k}={v:g}" for k, v in change.items())
-            raise UserError(f"--range: at {where} (the other parameters mid-range) the simulation {why} under "
-                            f"seeded random actions: no run could train there; narrow the range")
+        if why is None:
+            continue
+        own = simulation_fault(family, {p.name: p.low / 2 + p.high / 2 for p in family.params}, physics)
+        if own is not None:  # not the range's fault: the probe itself, or the family, is broken
+            raise UserError(f"{family.name}: the simulation {own} even at the middle of the family's own ranges")
+        where = ", ".join(f"{k}={v:g}" for k, v in change.items())
+        others = ("the middle of its range" if len(names) == 1 else "the middles of their ranges") if i == 0 \
+            else "the other parameters at their ranges' middles"
+        raise UserError(f"--range: at {where} ({others}) the simulation {why} under seeded random actions: "
+                        f"no run could train there; narrow the range")
