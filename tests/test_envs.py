@@ -85,6 +85,6 @@ def test_bad_params_are_user_errors():
     with pytest.raises(UserError, match="admissible"):
         family.make({**midpoint(family), "pole_mass": -1.0})
     # any caller's value that is not a float (an int past float's range, as JSON allows) is one line
-    for bad in (10**400, "0.5", None, True, math.nan):
+    for bad in (10**400, 10**5000, "0.5", b"0.5", None, True, np.bool_(True), math.nan):
         with pytest.raises(UserError, match="length: value .* is not a finite number"):
             family.check_params({**midpoint(family), "length": bad})

@@ -107,6 +107,7 @@ def test_a_file_larger_than_listed_is_stopped_while_downloading(tmp_path, hub):
     hub.hostile["evil/understated"] = {"sizes": {"big.safetensors": 1000}}
     pull_fails(tmp_path, "evil/understated", "sent more than the 1,000 bytes it lists")
     assert cache_bytes(tmp_path) <= 1000 + 64 * 1024  # the partial file is removed; only metadata is left
+    assert not list((tmp_path / "hf-home").rglob("*.incomplete"))
 
 
 def test_too_many_bytes_in_all_are_refused(tmp_path, hub, entry_bytes):

@@ -178,7 +178,7 @@ def test_cli_export_and_evaluate_refuse_a_tampered_run_in_one_line(run, tmp_path
                       f"{norm / 'policy.safetensors'}: malformed metadata, obs_norm is 'x'")
 
 
-def test_a_run_naming_code_imports_it_only_with_trust_code(run, tmp_path):
+def test_a_run_naming_code_imports_it_only_with_trust_code(run, tmp_path, monkeypatch):
     """The hash has no key: a stranger's run folder can name any module. Nothing is imported unless asked."""
     code = tmp_path / "code"
     code.mkdir()
@@ -192,8 +192,11 @@ def test_a_run_naming_code_imports_it_only_with_trust_code(run, tmp_path):
     assert_user_error(run_cli("export", str(bad), "-o", str(out), env=env),
                       "source src-0 is a Python controller (src-0, imported as py:planted_module:CONTROLLER), "
                       "not MLP data")
-    with pytest.raises(UserError, match="is Python code"):
-        load_target(bad)
+    monkeypatch.syspath_prepend(str(code))  # importable here too: only the refusal keeps it out
+    spaced = tampered(run, tmp_path / "spaced", first_source(kind="file", pinned=" py:planted_module:CONTROLLER"))
+    for folder in (bad, spaced):
+        with pytest.raises(UserError, match="is Python code"):
+            load_target(folder)
     assert not marker.exists() and not out.exists()
     # asked to, it imports the module (which is not a controller: refused after, in one line)
     assert_user_error(run_cli("evaluate", str(bad), "--episodes", "1", "--trust-code", env=env),

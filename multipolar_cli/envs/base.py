@@ -10,8 +10,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 
-from multipolar_cli.errors import UserError
+from multipolar_cli.errors import UserError, described
 
 
 @dataclass(frozen=True)
@@ -110,11 +111,11 @@ class EnvFamily:
         for p in self.params:
             v = params[p.name]
             try:  # an int past float's range (JSON has no limit), a string, None: each a user's value
-                value = float(v) if not isinstance(v, (bool, str)) else math.nan
+                value = math.nan if isinstance(v, (bool, np.bool_, str, bytes, bytearray)) else float(v)
             except (OverflowError, TypeError, ValueError):
                 value = math.nan
             if not math.isfinite(value):
-                raise UserError(f"{p.name}: value {str(v)[:40]!r} is not a finite number")
+                raise UserError(f"{p.name}: value {described(v)} is not a finite number")
             check_value(p, value)
 
     def make(self, params: Mapping[str, float], physics: str = DEFAULT_PHYSICS, **kwargs: Any) -> gym.Env:

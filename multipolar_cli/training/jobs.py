@@ -142,22 +142,26 @@ def _runtime_warnings_held() -> Iterator[list]:
     and shown when the block ends, unless it empties the list: a failure that names its reason in one
     line drops them, as they say the same thing first. Other warnings are shown as they come."""
     held: list = []
-    with warnings.catch_warnings():  # restores showwarning, as the filters
-        show = warnings.showwarning
+    show = warnings.showwarning  # (not catch_warnings: it would also undo filters added during the run)
 
-        def hold(message, category, filename, lineno, file=None, line=None):
-            if not issubclass(category, RuntimeWarning):
-                show(message, category, filename, lineno, file, line)
-            elif len(held) < HELD_WARNINGS:
-                held.append((message, category, filename, lineno, file, line))
+    def hold(message, category, filename, lineno, file=None, line=None):
+        if not issubclass(category, RuntimeWarning):
+            show(message, category, filename, lineno, file, line)
+        elif len(held) < HELD_WARNINGS:
+            held.append((message, category, filename, lineno, file, line))
 
-        warnings.showwarning = hold
-        try:
-            yield held
-        finally:
+    warnings.showwarning = hold
+    try:
+        yield held
+    except BaseException as e:
+        if not isinstance(e, Exception):  # Ctrl-C, SIGTERM's exit: nothing to explain
+            held.clear()
+        raise
+    finally:
+        if warnings.showwarning is hold:  # else someone replaced it since: theirs stays
             warnings.showwarning = show
-            for w in held:
-                show(*w)
+        for w in held:
+            show(*w)
 
 
 def _learn(model: BaseAlgorithm, timesteps: int, report: ProgressFn, extra: Sequence = ()) -> EpisodeLog:

@@ -125,8 +125,8 @@ class CodeSourceRefused(UserError):
     """A recorded source is code, and the caller did not say it trusts the record."""
 
     def __init__(self, source_id: str, ref: str):
-        self.source_id, self.ref = source_id, ref
-        super().__init__(f"source {source_id} of this run is Python code ({ref}): loading it imports that module, "
+        self.source_id, self.ref = source_id, ref if len(ref) <= 200 else ref[:200] + "..."
+        super().__init__(f"source {source_id} of this run is Python code ({self.ref}): loading it imports that module, "
                          f"which runs its code; pass --trust-code (trust_code=True in Python) if you made this run "
                          f"or trust who did")
 
