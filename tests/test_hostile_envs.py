@@ -1,5 +1,6 @@
-"""Instances a simulator cannot survive: `sample-envs` refuses ranges that reach them, in one line, and an
-instances file written by other means fails its run with the reason in one line, not a traceback."""
+"""Instances a simulator cannot survive: `sample-envs` refuses ranges that reach them and `transfer` such a
+target of a file written by other means, in one line each; a run that meets one anyway fails with the
+reason in one line, not a traceback."""
 
 from __future__ import annotations
 
@@ -8,8 +9,12 @@ import warnings
 import pytest
 
 from multipolar_cli.envs import get_family
-from multipolar_cli.envs.instances import Instance, InstanceSet, Range, parse_range, write
+from multipolar_cli.envs.instances import Instance, InstanceSet, Range, parse_range, read, write
+from multipolar_cli.errors import UserError
+from multipolar_cli.training import jobs as training
+from multipolar_cli.training.config import resolve
 from multipolar_cli.training.jobs import HELD_WARNINGS, _runtime_warnings_held
+from multipolar_cli.zoo.store import Zoo
 
 from tests.conftest import run_cli
 
@@ -41,14 +46,25 @@ def test_a_simulation_out_of_range_fails_with_its_reason(tmp_path, family, range
     refused = run_cli(*args)
     assert refused.returncode == 2 and "no run could train there" in refused.stderr and not inst.exists()
     assert len(refused.stderr.strip().splitlines()) == 1, refused.stderr
-    written_by_hand(inst, family, ranges)  # as a user's own script might: the run is the last line of defence
+    # written by other means: transfer probes a target outside the family's ranges before any run
+    written_by_hand(inst, family, ranges)
     proc = run_cli("transfer", "--instances", str(inst), "--target", "0", "--method", "mlp", "--timesteps",
-                   str(steps), "--runs", str(tmp_path / "runs"), env={"COLUMNS": "1000", "PYTHONWARNINGS": "default"})
-    assert proc.returncode == 1  # a run failed, with its reason
-    assert "Traceback" not in proc.stderr + proc.stdout
-    assert "RuntimeWarning" not in proc.stderr + proc.stdout  # NumPy's overflow warnings say it before, in 2 lines
-    failed = [line for line in (proc.stderr + proc.stdout).splitlines() if line.startswith("failed ")]
-    assert len(failed) == 1 and reason in failed[0] and "status failed" in failed[0], proc.stderr + proc.stdout
+                   str(steps), "--runs", str(tmp_path / "runs"), env={"COLUMNS": "1000"})
+    assert proc.returncode == 2 and f"instance 0 of {inst}: at " in proc.stderr, proc.stderr
+    assert f"(outside {family}'s ranges)" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert not (tmp_path / "runs").exists()
+    # the run itself is the last line of defence (for what 300 random steps do not reach): its reason
+    # in one line, and no RuntimeWarning before it
+    fam = get_family(family)
+    target = read(inst).get(0)
+    job = training.make_transfer_job(fam, target, "mlp", 1, resolve(fam, {}, steps), [], Zoo(tmp_path / "zoo"),
+                                     tmp_path / "runs")
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("default")
+        with pytest.raises(UserError) as e:
+            training.run_transfer(job, lambda *a: None)
+    assert reason in str(e.value) and "status failed" in str(e.value) and "\n" not in str(e.value), str(e.value)
+    assert not [w for w in seen if issubclass(w.category, RuntimeWarning)], [str(w.message) for w in seen]
 
 
 def test_runtime_warnings_of_a_run_are_shown_after_it_and_others_at_once():
@@ -89,3 +105,19 @@ def test_the_probe_is_one_line_on_a_pybullet_family_too(tmp_path):
                    env={"PYTHONWARNINGS": "default"})
     assert proc.returncode == 2 and "at leg_length=1e+300 (the middle of its range)" in proc.stderr, proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and not out.exists(), proc.stderr
+
+
+def test_train_source_and_sweep_probe_an_instance_outside_the_ranges_too(tmp_path):
+    inst = tmp_path / "inst.json"
+    written_by_hand(inst, "cartpole", ["length=1e300:1e300"])
+    for args in (["train-source", "--instances", str(inst), "--ids", "0", "--seeds", "1", "--zoo", str(tmp_path / "z")],
+                 ["sweep", "--instances", str(inst), "--targets", "0", "--methods", "mlp", "--seeds", "1",
+                  "--runs", str(tmp_path / "r")]):
+        proc = run_cli(*args, "--timesteps", "1000")
+        assert proc.returncode == 2 and f"instance 0 of {inst}: at length=1e+300 (outside cartpole's ranges)" \
+            in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert not (tmp_path / "z").exists() and not (tmp_path / "r").exists()
+    # inside the family's ranges nothing is probed: the paper's instances start as they did
+    written_by_hand(inst, "cartpole", ["length=0.5:0.5"])
+    assert run_cli("sweep", "--instances", str(inst), "--targets", "0", "--methods", "mlp", "--seeds", "1",
+                   "--runs", str(tmp_path / "r"), "--timesteps", "1000", "--dry-run").returncode == 0

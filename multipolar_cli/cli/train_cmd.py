@@ -59,7 +59,7 @@ def train_source(
     check_output_dir(zoo_obj.root, "--zoo")
     plan, kept = [], []
     for i in parse_ints(ids, "--ids"):
-        inst = inst_set.get(i)
+        inst = _simulating(family, inst_set.get(i), instances_file)
         for s in parse_ints(seeds, "--seeds"):
             entry = source_id(family.name, i, s, inst.physics)
             if zoo_obj.path(entry).exists() and not overwrite:
@@ -127,6 +127,14 @@ def _check_backend(backend: str, address: Optional[str], cpus_per_run: Optional[
         import_ray()
 
 
+def _simulating(family, inst, instances_file: Path):
+    """`inst`, once a probe found it can be simulated (`envs.check.check_instance`)."""
+    from multipolar_cli.envs.check import check_instance
+
+    check_instance(family, inst.params, inst.physics, f"instance {inst.id} of {instances_file}")
+    return inst
+
+
 def _targets_setup(methods: str, flag: str, instances_file: Path, config: Optional[Path], sets: list[str],
                    timesteps: Optional[int], zoo: Optional[Path]):
     """What `transfer` and `sweep` both check first: methods, instances, hyperparameters, zoo."""
@@ -190,7 +198,7 @@ def transfer(
     if any(m != "mlp" for m in methods) and not source_ids:
         raise UserError("--sources is required for transfer methods (e.g. --sources a,b,c,d)")
     entries = resolve_all(source_ids, zoo_obj, family)
-    targets = [inst_set.get(t) for t in parse_ints(target, "--target")]
+    targets = [_simulating(family, inst_set.get(t), instances_file) for t in parse_ints(target, "--target")]
     seeds = parse_ints(seed, "--seed")
     plan = []
     for t in targets:
@@ -282,7 +290,8 @@ def sweep(
         entries = zoo_sources(zoo_obj, zoo_obj.entries(family.name, problems))
         for p in problems:  # a file we cannot read may be of any family: say so, draw from the rest
             _warn(f"skipped {p}")
-    plan = sweep_lib.plan(family, [inst_set.get(t) for t in parse_ints(targets, "--targets")], method_list,
+    plan = sweep_lib.plan(family, [_simulating(family, inst_set.get(t), instances_file)
+                                   for t in parse_ints(targets, "--targets")], method_list,
                           parse_ints(seeds, "--seeds"), cfg, entries, zoo_obj, runs, ks, source_sets,
                           sampling_seed, str(instances_file), overwrite, mix_physics,
                           parse_names(designs, "--designs"), high_above, low_below)

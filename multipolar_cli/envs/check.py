@@ -286,3 +286,17 @@ def probe_ranges(family: EnvFamily, ranges: Mapping[str, tuple[float, float]], n
             else "the other parameters at their ranges' middles"
         raise UserError(f"--range: at {where} ({others}) the simulation {why} under seeded random actions: "
                         f"no run could train there; narrow the range")
+
+
+def check_instance(family: EnvFamily, params: Mapping[str, float], physics: str, label: str) -> None:
+    """Refuse an instance outside the family's own ranges where the simulation fails (`simulation_fault`):
+    a file written or edited by other means than `sample-envs`, which probes what it writes. Inside the
+    ranges, nothing to do."""
+    outside = {p.name: params[p.name] for p in family.params if not p.low <= params[p.name] <= p.high}
+    if not outside:
+        return
+    why = simulation_fault(family, params, physics)
+    if why is not None:
+        where = ", ".join(f"{k}={v:g}" for k, v in outside.items())
+        raise UserError(f"{label}: at {where} (outside {family.name}'s ranges) the simulation {why} under seeded "
+                        f"random actions: no run could train on it")
