@@ -107,6 +107,7 @@ def zoo_evaluate(
     """
     from multipolar_cli.deploy.evaluate import compare
     from multipolar_cli.envs import get_family, instances
+    from multipolar_cli.envs.check import check_instance
     from multipolar_cli.errors import UserError
     from multipolar_cli.zoo.refs import resolve_all
     from multipolar_cli.zoo.store import Zoo, check_fits
@@ -129,6 +130,8 @@ def zoo_evaluate(
               inst.physics if inst is not None else e.meta.instance.physics) for e in entries]
     for e, params, physics in where:  # every source checked against its env before any episode runs
         check_fits(get_family(e.meta.family), params, [e], physics)
+        check_instance(get_family(e.meta.family), params, physics, f"instance {inst.id} of {instances_file}"
+                       if inst is not None else f"the own instance of source {e.meta.id}")
     rows = []
     for e, params, physics in where:
         family = get_family(e.meta.family)

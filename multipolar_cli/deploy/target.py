@@ -28,6 +28,7 @@ from stable_baselines3.sac.policies import Actor, SACPolicy
 
 from multipolar_cli.training.config import ACTIVATIONS, resolve
 from multipolar_cli.envs import DEFAULT_PHYSICS, EnvFamily, get_family
+from multipolar_cli.envs.check import check_instance
 from multipolar_cli.errors import UserError, described
 from multipolar_cli.training.heads import ALL_METHODS, PRE_TANH_LIMIT, MultipolarHead
 from multipolar_cli.training.policies import MultipolarPolicy, MultipolarSACPolicy
@@ -187,7 +188,7 @@ def load_target(run_dir: str | Path, zoo: str | Path | None = None, trust_code: 
     if bad:
         raise UserError(f"{path}: {bad[0]} holds NaN or infinite values")
     try:
-        return _build(meta, tensors, zoo, trust_code)
+        return _build(meta, tensors, zoo, trust_code, f"{path}: the target instance")
     except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as e:  # a tampered or foreign file
         raise UserError(f"{path} does not describe a loadable target ({type(e).__name__}: "
                         f"{str(e).splitlines()[0] if str(e) else ''})") from None
@@ -268,11 +269,15 @@ def _check_meta(meta: dict[str, Any], path: Path, zoo: str | Path | None) -> Non
         text("zoo", meta.get("zoo"))
 
 
-def _build(meta: dict[str, Any], tensors: dict[str, th.Tensor], zoo: str | Path | None, trust_code: bool) -> Target:
+def _build(meta: dict[str, Any], tensors: dict[str, th.Tensor], zoo: str | Path | None, trust_code: bool,
+           label: str) -> Target:
     family = get_family(meta["env"])
     cfg = resolve(family, meta["hyperparameters"])
     method = meta["method"]
     bank = None
+    family.check_params(meta["target"]["params"])
+    # an edited file's instance may be one no simulator survives: refused here, not by Box2D mid-episode
+    check_instance(family, meta["target"]["params"], meta["target"].get("physics", DEFAULT_PHYSICS), label)
     env = family.make(meta["target"]["params"])
     obs_space, act_space = env.observation_space, env.action_space
     env.close()
