@@ -107,14 +107,16 @@ def test_the_probe_is_one_line_on_a_pybullet_family_too(tmp_path):
     assert len(proc.stderr.strip().splitlines()) == 1 and not out.exists(), proc.stderr
 
 
-def test_train_source_sweep_and_zoo_evaluate_probe_an_instance_outside_the_ranges_too(tmp_path):
+def test_every_command_that_uses_an_instance_outside_the_ranges_probes_it(tmp_path):
     inst = tmp_path / "inst.json"
     written_by_hand(inst, "cartpole", ["length=1e300:1e300"])
     for args in (["train-source", "--instances", str(inst), "--ids", "0", "--seeds", "1", "--zoo", str(tmp_path / "z"),
                   "--timesteps", "1000"],
                  ["sweep", "--instances", str(inst), "--targets", "0", "--methods", "mlp", "--seeds", "1",
                   "--runs", str(tmp_path / "r"), "--timesteps", "1000"],
-                 ["zoo", "evaluate", "cartpole-i2-s1", "--instances", str(inst), "--target", "0"]):
+                 ["zoo", "evaluate", "cartpole-i2-s1", "--instances", str(inst), "--target", "0"],
+                 ["zoo", "import-sb3", str(tmp_path / "model.zip"), "--env", "cartpole", "--instance", str(inst),
+                  "--id", "0", "--zoo", str(tmp_path / "z")]):  # refused before the model is read
         proc = run_cli(*args)
         assert proc.returncode == 2 and f"instance 0 of {inst}: at length=1e+300 (outside cartpole's ranges)" \
             in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr

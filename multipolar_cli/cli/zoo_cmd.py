@@ -272,6 +272,9 @@ def zoo_import_sb3(
         if inst_set.family != family.name:
             raise UserError(f"instances file {instances_file} is for env {inst_set.family}, not {family.name}")
         inst, file_name = inst_set.get(instance_id), instances_file.name
+        from multipolar_cli.envs.check import check_instance
+
+        check_instance(family, inst.params, inst.physics, f"instance {inst.id} of {instances_file}")
     root = Zoo(zoo).root
     check_output_dir(root, "--zoo")
     vecnormalize, found = find_vecnormalize(model, vecnormalize, no_vecnormalize)
