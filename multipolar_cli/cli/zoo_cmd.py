@@ -252,6 +252,7 @@ def zoo_import_sb3(
     import re
 
     from multipolar_cli.envs import get_family, instances
+    from multipolar_cli.envs.check import check_instance
     from multipolar_cli.errors import UserError
     from multipolar_cli.fileio import check_output_dir
     from multipolar_cli.zoo.sb3 import default_entry_id, find_vecnormalize, import_sb3
@@ -272,8 +273,6 @@ def zoo_import_sb3(
         if inst_set.family != family.name:
             raise UserError(f"instances file {instances_file} is for env {inst_set.family}, not {family.name}")
         inst, file_name = inst_set.get(instance_id), instances_file.name
-        from multipolar_cli.envs.check import check_instance
-
         check_instance(family, inst.params, inst.physics, f"instance {inst.id} of {instances_file}")
     root = Zoo(zoo).root
     check_output_dir(root, "--zoo")

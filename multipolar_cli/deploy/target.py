@@ -275,12 +275,11 @@ def _build(meta: dict[str, Any], tensors: dict[str, th.Tensor], zoo: str | Path 
     cfg = resolve(family, meta["hyperparameters"])
     method = meta["method"]
     bank = None
-    family.check_params(meta["target"]["params"])
-    # an edited file's instance may be one no simulator survives: refused here, not by Box2D mid-episode
-    check_instance(family, meta["target"]["params"], meta["target"].get("physics", DEFAULT_PHYSICS), label)
-    env = family.make(meta["target"]["params"])
+    env = family.make(meta["target"]["params"])  # (checks the parameters)
     obs_space, act_space = env.observation_space, env.action_space
     env.close()
+    # an edited file's instance may be one no simulator survives: refused here, not by Box2D mid-episode
+    check_instance(family, meta["target"]["params"], meta["target"].get("physics", DEFAULT_PHYSICS), label)
     mean, var = tensors.get("obs_norm.mean"), tensors.get("obs_norm.var")
     if (mean is None) != (var is None) or mean is not None and not (
             mean.shape == var.shape == obs_space.shape and bool((var >= 0).all())):

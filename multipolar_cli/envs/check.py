@@ -278,7 +278,7 @@ def probe_ranges(family: EnvFamily, ranges: Mapping[str, tuple[float, float]], n
         why = simulation_fault(family, params, physics)
         if why is None:
             continue
-        own = simulation_fault(family, {p.name: p.low / 2 + p.high / 2 for p in family.params}, physics)
+        own = simulation_fault(family, at(family, 0.5), physics)
         if own is not None:  # not the range's fault: the probe itself, or the family, is broken
             raise UserError(f"{family.name}: the simulation {own} even at the middle of the family's own ranges")
         where = ", ".join(f"{k}={v:g}" for k, v in change.items())

@@ -137,10 +137,10 @@ HELD_WARNINGS = 100  # a bound on what `_runtime_warnings_held` keeps (a filter 
 
 
 @contextmanager
-def _runtime_warnings_held() -> Iterator[list]:
+def _runtime_warnings_held() -> Iterator[None]:
     """RuntimeWarnings (NumPy's "overflow encountered in cast" from an env out of range, ...) kept back
-    and shown when the block ends, unless it empties the list: a failure that names its reason in one
-    line drops them, as they say the same thing first. Other warnings are shown as they come."""
+    and shown when the block ends, unless it ends in a UserError, whose one line says why (the warnings
+    before it would only repeat that), or in Ctrl-C / SIGTERM's exit. Other warnings show as they come."""
     held: list = []
     show = warnings.showwarning  # (not catch_warnings: it would also undo filters added during the run)
 
@@ -152,9 +152,9 @@ def _runtime_warnings_held() -> Iterator[list]:
 
     warnings.showwarning = hold
     try:
-        yield held
+        yield
     except BaseException as e:
-        if not isinstance(e, Exception):  # Ctrl-C, SIGTERM's exit: nothing to explain
+        if isinstance(e, UserError) or not isinstance(e, Exception):
             held.clear()
         raise
     finally:
@@ -168,12 +168,8 @@ def _learn(model: BaseAlgorithm, timesteps: int, report: ProgressFn, extra: Sequ
     """Train; a run whose weights turn NaN/inf, or whose policy cannot even be evaluated any more
     (torch refuses NaN parameters: SB3's MlpPolicy's distributions check them, and sampling from NaN
     probabilities fails), ends with `UserError("diverged ...")`."""
-    with _runtime_warnings_held() as held:
-        try:
-            return _learn_checked(model, timesteps, report, extra)
-        except UserError:  # its line says why: the env's overflow warnings before it would only repeat that
-            held.clear()
-            raise
+    with _runtime_warnings_held():
+        return _learn_checked(model, timesteps, report, extra)
 
 
 def _learn_checked(model: BaseAlgorithm, timesteps: int, report: ProgressFn, extra: Sequence) -> EpisodeLog:
