@@ -4,6 +4,7 @@ reason in one line, not a traceback."""
 
 from __future__ import annotations
 
+import os
 import warnings
 
 import pytest
@@ -105,6 +106,42 @@ def test_the_probe_is_one_line_on_a_pybullet_family_too(tmp_path):
                    env={"PYTHONWARNINGS": "default"})
     assert proc.returncode == 2 and "at leg_length=1e+300 (the middle of its range)" in proc.stderr, proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and not out.exists(), proc.stderr
+
+
+NAN_FAMILY = """\
+import dataclasses
+
+from multipolar_cli.envs import cartpole
+
+
+def apply(env, params):
+    \"\"\"A plugin's bug: whatever the parameters, gravity is NaN.\"\"\"
+    env = cartpole.apply(env, params)
+    env.unwrapped.gravity = float("nan")
+    return env
+
+
+FAMILY = dataclasses.replace(cartpole.FAMILY, name="nancart", apply=apply)
+"""
+
+
+def test_a_family_broken_at_its_own_middle_is_blamed_not_the_users_range(tmp_path):
+    """The probe's failure at the given range is checked against the family's own middle: a plugin whose
+    `apply` is broken is named as such, not the range the user gave."""
+    from multipolar_cli.envs import PLUGINS_VAR
+
+    (tmp_path / "nan_family.py").write_text(NAN_FAMILY)
+    inherited = os.environ.get("PYTHONPATH")
+    env = {"PYTHONPATH": os.pathsep.join(filter(None, (str(tmp_path), inherited))), PLUGINS_VAR: "nan_family:FAMILY"}
+    out = tmp_path / "inst.json"
+    proc = run_cli("sample-envs", "nancart", "-n", "2", "-o", str(out), "--range", "length=0.2:0.3", env=env)
+    assert proc.returncode == 2 and proc.stderr.strip().endswith(
+        "nancart: the simulation gives NaN or infinite observations after 1 steps even at the middle of the "
+        "family's own ranges"), proc.stderr
+    assert "--range" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1 and not out.exists()
+    # the same file without the bug (a built-in family) is written: the range itself was fine
+    run_cli("sample-envs", "cartpole", "-n", "2", "-o", str(out), "--range", "length=0.2:0.3", check=True)
+    assert out.exists()
 
 
 def test_every_command_that_uses_an_instance_outside_the_ranges_probes_it(tmp_path):
