@@ -47,7 +47,9 @@ def test_one_sources_list_of_every_kind_trains_to_a_report(tiny_zoo, tmp_path, h
     proc = cli(env, "transfer", "--instances", str(tiny_zoo["cartpole"]), "--target", "5", "--sources", sources,
                "--method", "multipolar,rpl", "--timesteps", "256", "--set", "n_envs=2", "--set", "n_steps=64",
                "--set", "batch_size=64", "--zoo", zoo, "--runs", str(runs))
-    assert proc.returncode == 2 and "more than once" in proc.stderr  # the same SB3 model twice, under one id
+    # the same SB3 model twice, under one id: both references named
+    assert proc.returncode == 2 and "two sources are named sb3-ppo-cartpole-v1 (sb3:" in proc.stderr, proc.stderr
+    assert "hf:sb3/ppo-CartPole-v1): each source needs its own name" in proc.stderr
     sources = sources.replace(f"sb3:{tmp_path / 'ppo-CartPole-v1.zip'},", "")
     proc = cli(env, "transfer", "--instances", str(tiny_zoo["cartpole"]), "--target", "5", "--sources", sources,
                "--method", "multipolar", "--timesteps", "256", "--set", "n_envs=2", "--set", "n_steps=64",

@@ -13,7 +13,9 @@ import pytest
 from gymnasium import spaces
 
 from multipolar_cli.errors import UserError
-from multipolar_cli.zoo.controllers import Controller
+from multipolar_cli.envs import get_family
+from multipolar_cli.envs.check import at, observation_batch
+from multipolar_cli.zoo.controllers import PREFLIGHT_ROWS, Controller, ControllerError, preflight
 from multipolar_cli.zoo.refs import rebuild, resolve, resolve_all
 from multipolar_cli.zoo.sources import SourceBank
 from multipolar_cli.zoo.store import Zoo
@@ -61,11 +63,83 @@ def test_bank_calls_a_controller_beside_stacked_mlps(rng):
 def test_controller_outputs_are_checked(rng):
     bad = Controller("bad", family="cartpole", act=lambda o: np.full(len(o), 5), observation_shape=(4,),
                      action_space=spaces.Discrete(2))
-    with pytest.raises(ValueError, match="outside"):
+    with pytest.raises(ControllerError, match="controller bad returned an action outside 0..1"):
         SourceBank([bad])(rng.normal(size=(3, 4)))
     box = Controller("box", family="lunarlander", act=lambda o: np.full((len(o), 2), 7.0), observation_shape=(8,),
                      action_space=spaces.Box(-1, 1, (2,)))
     np.testing.assert_array_equal(SourceBank([box])(rng.normal(size=(3, 8))), np.ones((3, 1, 2)))  # clipped
+
+
+def _stateful():
+    calls = []
+
+    def act(obs):
+        calls.append(1)
+        return np.full(len(obs), len(calls) % 2)
+    return act
+
+
+def _cartpole_controller(act, box: bool = False) -> Controller:
+    space = spaces.Box(-1, 1, (1,)) if box else spaces.Discrete(2)
+    return Controller("c", family="cartpole", act=act, observation_shape=(4,), action_space=space)
+
+
+def _raise(obs):
+    raise RuntimeError("encoder offline\nsecond line")
+
+
+def _mutate(obs):
+    obs[0, 0] = 0.0
+    return right_if_falling_right(obs)
+
+
+@pytest.mark.parametrize("act,box,fragment", [
+    (_raise, False, "controller c failed: RuntimeError: encoder offline"),
+    (lambda o: None, False, "controller c returned None for 8 observations"),
+    (lambda o: 1, False, "controller c returned an array of shape () for 8 observations, not (8,)"),
+    (lambda o: np.ones((len(o), 2), int), False, "returned an array of shape (8, 2) for 8 observations, not (8,)"),
+    (lambda o: np.array(["left"] * len(o)), False, "returned values of dtype <U4 (not numbers)"),
+    (lambda o: np.full(len(o), 0.5), False, "returned non-integer discrete actions"),
+    (lambda o: np.full((len(o), 1), 1j), True, "returned complex numbers"),
+    (lambda o: np.full((len(o), 1), np.nan), True, "returned a NaN or infinite action"),
+    (_mutate, False, "assignment destination is read-only (its observations are read-only"),
+    (_stateful(), False, "controller c is not deterministic: two calls on the same 8 observations"),
+    (lambda o: np.full(len(o), int(len(o) > 1)), False, "acts on observation 0 alone differently than within a batch"),
+])
+def test_a_controller_is_tried_on_real_observations_before_it_acts(act, box, fragment):
+    family = get_family("cartpole")
+    env = family.make(at(family, 0.5))
+    obs = observation_batch(env, PREFLIGHT_ROWS)
+    env.close()
+    assert obs.shape == (PREFLIGHT_ROWS, 4) and len(np.unique(obs, axis=0)) == PREFLIGHT_ROWS
+    with pytest.raises(ControllerError) as e:
+        preflight(_cartpole_controller(act, box), obs)
+    assert fragment in str(e.value) and "\n" not in str(e.value)
+    preflight(_cartpole_controller(right_if_falling_right), obs)  # a good one passes, bools and (N,) boxes too
+    preflight(_cartpole_controller(lambda o: o[:, 2] > 0), obs)
+    preflight(_cartpole_controller(lambda o: o[:, 2] * 10.0, box=True), obs)
+
+
+FLAKY = Controller("flaky", family="cartpole", observation_shape=(4,), action_space=spaces.Discrete(2),
+                   act=lambda o: _raise(o) if os.environ.get("FLAKY_BROKEN") else right_if_falling_right(o))
+
+
+def test_a_failing_controller_is_one_line_before_training_and_in_evaluate(tiny_zoo, tmp_path):
+    runs = tmp_path / "runs"
+    args = ["transfer", "--instances", str(tiny_zoo["cartpole"]), "--target", "5", "--sources",
+            "cartpole-i0-s1,py:tests.test_refs:FLAKY", "--timesteps", "256", "--set", "n_envs=2", "--set",
+            "n_steps=64", "--set", "batch_size=64", "--zoo", str(tiny_zoo["zoo"]), "--runs", str(runs)]
+    broken = {"FLAKY_BROKEN": "1"}
+    proc = run_cli(*args, env=broken)
+    assert proc.returncode == 2 and proc.stderr.strip() == \
+        "error: controller flaky failed: RuntimeError: encoder offline", proc.stderr
+    assert not runs.exists()  # refused before any run folder
+    run_cli(*args, check=True)
+    run = next(runs.glob("cartpole-multipolar-k2-i5-*"))
+    proc = run_cli("evaluate", str(run), "--episodes", "1", "--trust-code", env=broken)
+    assert proc.returncode == 2 and proc.stderr.strip() == \
+        "error: controller flaky failed: RuntimeError: encoder offline", proc.stderr
+    assert run_cli("evaluate", str(run), "--episodes", "1", "--trust-code").returncode == 0
 
 
 def test_py_reference_records_its_code_identity():

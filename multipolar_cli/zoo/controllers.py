@@ -1,6 +1,8 @@
 """Python controllers as sources: a hand-written deterministic policy is a batched callable.
 
     from gymnasium import spaces
+
+from multipolar_cli.errors import UserError
     from multipolar_cli.zoo.controllers import Controller
 
     def balance(obs):                      # (N, 4) observations -> (N,) actions
@@ -25,6 +27,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from gymnasium import spaces
+
+from multipolar_cli.errors import UserError
 
 ENTRY_POINTS = "multipolar.sources"
 
@@ -64,18 +68,64 @@ class Controller:
         return int(self.action_space.n) if self.discrete else int(np.prod(self.action_space.shape))
 
     def actions(self, obs: np.ndarray) -> np.ndarray:
-        """(N, obs_dim) -> (N, D) float32: one-hot for discrete actions, clipped to the bounds for box ones."""
-        a = np.asarray(self.act(obs))
+        """(N, obs_dim) -> (N, D) float32: one-hot for discrete actions, clipped to the bounds for box ones.
+        The controller failing or breaking its contract is a `ControllerError`, one line naming it."""
+        try:
+            a = np.asarray(self.act(obs))
+        except Exception as e:  # noqa: BLE001 - the user's code: any failure is one line naming the controller
+            first = str(e).strip().splitlines()
+            hint = " (its observations are read-only: a controller must not change them)" \
+                if isinstance(e, ValueError) and "read-only" in str(e) else ""
+            raise ControllerError(f"controller {self.name} failed: {type(e).__name__}"
+                                  f"{': ' + first[0][:200] if first else ''}{hint}") from None
         n = len(obs)
+        if a.dtype.kind not in "biuf":  # None, strings, objects, complex numbers: not actions
+            what = "None" if a.dtype == object and a.ndim == 0 and a.item() is None else \
+                "complex numbers" if a.dtype.kind == "c" else f"values of dtype {a.dtype} (not numbers)"
+            raise ControllerError(f"controller {self.name} returned {what} for {n} observations")
+        want = (n,) if self.discrete else (n, self.action_dim)
+        if a.size != int(np.prod(want)) or (a.ndim and a.shape[0] != n):
+            raise ControllerError(f"controller {self.name} returned an array of shape {a.shape} for {n} observations, "
+                                  f"not {want}{' or (N,)' if not self.discrete and self.action_dim == 1 else ''}")
         if self.discrete:
             a = a.reshape(n)
-            if not np.issubdtype(a.dtype, np.integer) and not np.all(a == np.round(a)):
-                raise ValueError(f"controller {self.name} returned non-integer discrete actions")
+            if a.dtype.kind == "f" and not np.all(a == np.round(a)):
+                raise ControllerError(f"controller {self.name} returned non-integer discrete actions")
             idx = a.astype(np.int64)
             if np.any((idx < 0) | (idx >= self.action_dim)):
-                raise ValueError(f"controller {self.name} returned an action outside 0..{self.action_dim - 1}")
+                raise ControllerError(f"controller {self.name} returned an action outside 0..{self.action_dim - 1}")
             return np.eye(self.action_dim, dtype=np.float32)[idx]
         a = a.reshape(n, self.action_dim).astype(np.float32)
         if not np.all(np.isfinite(a)):
-            raise ValueError(f"controller {self.name} returned a NaN or infinite action")
+            raise ControllerError(f"controller {self.name} returned a NaN or infinite action")
         return np.clip(a, self.action_space.low.astype(np.float32), self.action_space.high.astype(np.float32))
+
+
+class ControllerError(UserError):
+    """A controller raised, or returned what is not actions for the observations it was given."""
+
+
+PREFLIGHT_ROWS = 8  # real observations a controller is tried on before anything trains
+
+
+def preflight(controller: Controller, obs: np.ndarray) -> None:
+    """Call `controller` as the source bank will, on real observations `obs` of its env (N >= 2 rows,
+    read-only), and refuse it in one line if it fails, returns what is not actions, acts differently
+    when called again on the same observations, or acts on one row alone differently than within the
+    batch: a source is a deterministic, stateless function of each observation (the bank calls it once
+    per step for all envs, and again for the last states of episodes)."""
+    obs = np.array(obs, dtype=np.float64 if obs.dtype.kind != "f" else obs.dtype)
+    obs.flags.writeable = False
+    batch = controller.actions(obs)
+    if not np.array_equal(batch, controller.actions(obs), equal_nan=True):
+        raise ControllerError(f"controller {controller.name} is not deterministic: two calls on the same "
+                              f"{len(obs)} observations gave different actions (a source must be a function of "
+                              f"the observation, without randomness or state)")
+    for i in range(len(obs)):
+        alone = controller.actions(obs[i:i + 1])[0]
+        same = np.array_equal(alone, batch[i]) if controller.discrete else \
+            np.allclose(alone, batch[i], rtol=1e-5, atol=1e-6)
+        if not same:
+            raise ControllerError(f"controller {controller.name} acts on observation {i} alone differently than "
+                                  f"within a batch of {len(obs)}: act must map each row of its (N, "
+                                  f"{controller.obs_dim}) input on its own")

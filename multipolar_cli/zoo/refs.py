@@ -114,7 +114,9 @@ def resolve_all(refs: list[str], zoo: Zoo | None = None, family: Any = None) -> 
     ids = [s.id for s in out]
     dup = next((i for i in ids if ids.count(i) > 1), None)
     if dup is not None:
-        raise UserError(f"--sources names {dup} more than once")
+        refs_of = [s.ref for s in out if s.id == dup]
+        raise UserError(f"two sources are named {dup} ({', '.join(dict.fromkeys(refs_of))}): each source needs "
+                        f"its own name" if len(set(refs_of)) > 1 else f"the sources name {dup} more than once")
     return out
 
 
@@ -158,8 +160,10 @@ def rebuild(records: list[dict[str, Any]], zoo: Zoo, family: Any, trust_code: bo
             given = r.get("ref", ref)  # e.g. plugin:NAME, which the user knows, not its pinned py: path
             raise UserError(f"source {r['id']} ({given}) of this run cannot be loaded again: {e}") from None
         if len(found) != 1 or found[0].meta.content_hash != r["content_hash"]:
-            raise UserError(f"source {r['id']} ({ref}) is not the one this run was trained with "
-                            f"(its content hash changed)")
+            # a controller's hash covers its module's source file, package version and declared spaces
+            why = "its module's source file, package version or declared spaces changed" \
+                if len(found) == 1 and found[0].kind == "py" else "its content hash changed"
+            raise UserError(f"source {r['id']} ({ref}) is not the one this run was trained with ({why})")
         out.append(found[0])
     return out
 

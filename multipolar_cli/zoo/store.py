@@ -29,6 +29,7 @@ from multipolar_cli import __version__
 from multipolar_cli.envs.base import DEFAULT_PHYSICS
 from multipolar_cli.errors import UserError
 from multipolar_cli.fileio import atomic_write
+from multipolar_cli.zoo.controllers import PREFLIGHT_ROWS, Controller, preflight
 from multipolar_cli.zoo.sources import SourceActor
 from multipolar_cli.validation import one_line
 
@@ -318,16 +319,29 @@ def env_spaces(family: Any, params: dict[str, float], physics: str = DEFAULT_PHY
 
 def check_fits(family: Any, params: dict[str, float], entries: Sequence[ZooEntry],
                physics: str = DEFAULT_PHYSICS) -> None:
-    """Refuse a source of another family, or one whose spaces are not the env's, before it acts."""
-    obs_spec, act_spec = env_spaces(family, params, physics)
-    for e in entries:
-        m = e.meta
-        if m.family != family.name:
-            raise UserError(f"source {m.id} is from env {m.family}, the target is {family.name}")
-        if m.observation_space != obs_spec:
-            raise UserError(f"source {m.id} observes {m.observation_space.shape}, the env gives {obs_spec.shape}")
-        if m.action_space != act_spec:
-            raise UserError(f"source {m.id} acts in {_space_text(m.action_space)}, the env takes {_space_text(act_spec)}")
+    """Refuse a source of another family, or one whose spaces are not the env's, before it acts; and
+    a Python controller that does not act on the env's real observations as a source must
+    (`controllers.preflight`)."""
+    env = family.make(params, physics)
+    try:
+        obs_spec, act_spec = SpaceSpec.of(env.observation_space, bounds=False), SpaceSpec.of(env.action_space, bounds=True)
+        for e in entries:
+            m = e.meta
+            if m.family != family.name:
+                raise UserError(f"source {m.id} is from env {m.family}, the target is {family.name}")
+            if m.observation_space != obs_spec:
+                raise UserError(f"source {m.id} observes {m.observation_space.shape}, the env gives {obs_spec.shape}")
+            if m.action_space != act_spec:
+                raise UserError(f"source {m.id} acts in {_space_text(m.action_space)}, the env takes {_space_text(act_spec)}")
+        code = [e.actor for e in entries if isinstance(e.actor, Controller)]
+        if code:
+            from multipolar_cli.envs.check import observation_batch
+
+            obs = observation_batch(env, PREFLIGHT_ROWS)
+            for controller in code:
+                preflight(controller, obs)
+    finally:
+        env.close()
 
 
 def _space_text(s: SpaceSpec) -> str:
