@@ -4,6 +4,7 @@ reason in one line, not a traceback."""
 
 from __future__ import annotations
 
+import json
 import os
 import warnings
 
@@ -108,40 +109,103 @@ def test_the_probe_is_one_line_on_a_pybullet_family_too(tmp_path):
     assert len(proc.stderr.strip().splitlines()) == 1 and not out.exists(), proc.stderr
 
 
-NAN_FAMILY = """\
+PLUGIN_FAMILIES = """\
 import dataclasses
+
+import gymnasium as gym
+import numpy as np
 
 from multipolar_cli.envs import cartpole
 
 
-def apply(env, params):
+def nan_gravity(env, params):
     \"\"\"A plugin's bug: whatever the parameters, gravity is NaN.\"\"\"
     env = cartpole.apply(env, params)
     env.unwrapped.gravity = float("nan")
     return env
 
 
-FAMILY = dataclasses.replace(cartpole.FAMILY, name="nancart", apply=apply)
+class Padded(gym.ObservationWrapper):
+    def __init__(self, env, n):
+        super().__init__(env)
+        box = env.observation_space
+        self.n = n
+        self.observation_space = gym.spaces.Box(np.append(box.low, np.zeros(n, np.float32)),
+                                                np.append(box.high, np.ones(n, np.float32)), dtype=np.float32)
+
+    def observation(self, obs):
+        return np.append(obs, np.zeros(self.n, np.float32))
+
+
+def padded(env, params):
+    \"\"\"A long pole adds a sensor: the observation's size depends on a parameter.\"\"\"
+    return Padded(cartpole.apply(env, params), int(params["length"] > 2.0))
+
+
+NANCART = dataclasses.replace(cartpole.FAMILY, name="nancart", apply=nan_gravity)
+NONE_APPLY = dataclasses.replace(cartpole.FAMILY, name="noneapply", apply=lambda env, params: None)
+UNKNOWN_ID = dataclasses.replace(cartpole.FAMILY, name="unknownid", env_id="NoSuchCart-v9")
+PADDED = dataclasses.replace(cartpole.FAMILY, name="padded", apply=padded)
 """
 
 
-def test_a_family_broken_at_its_own_middle_is_blamed_not_the_users_range(tmp_path):
-    """The probe's failure at the given range is checked against the family's own middle: a plugin whose
-    `apply` is broken is named as such, not the range the user gave."""
+@pytest.fixture
+def plugin_families(tmp_path) -> dict[str, str]:
     from multipolar_cli.envs import PLUGINS_VAR
 
-    (tmp_path / "nan_family.py").write_text(NAN_FAMILY)
+    (tmp_path / "odd_families.py").write_text(PLUGIN_FAMILIES)
     inherited = os.environ.get("PYTHONPATH")
-    env = {"PYTHONPATH": os.pathsep.join(filter(None, (str(tmp_path), inherited))), PLUGINS_VAR: "nan_family:FAMILY"}
+    return {"PYTHONPATH": os.pathsep.join(filter(None, (str(tmp_path), inherited))),
+            PLUGINS_VAR: ",".join(f"odd_families:{n}" for n in ("NANCART", "NONE_APPLY", "UNKNOWN_ID", "PADDED"))}
+
+
+def one_line_refusal(proc, fragment: str) -> None:
+    assert proc.returncode == 2 and fragment in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+def test_a_family_broken_at_its_own_middle_is_blamed_not_the_users_range(tmp_path, plugin_families):
+    """The probe's failure at the given range is checked against the family's own middle: a plugin whose
+    `apply` is broken is named as such, not the range the user gave."""
     out = tmp_path / "inst.json"
-    proc = run_cli("sample-envs", "nancart", "-n", "2", "-o", str(out), "--range", "length=0.2:0.3", env=env)
-    assert proc.returncode == 2 and proc.stderr.strip().endswith(
-        "nancart: the simulation gives NaN or infinite observations after 1 steps even at the middle of the "
-        "family's own ranges"), proc.stderr
-    assert "--range" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1 and not out.exists()
-    # the same file without the bug (a built-in family) is written: the range itself was fine
+    proc = run_cli("sample-envs", "nancart", "-n", "2", "-o", str(out), "--range", "length=0.2:0.3",
+                   env=plugin_families)
+    one_line_refusal(proc, "nancart: the simulation gives NaN or infinite observations after 1 steps even at "
+                           "the middle of the family's own ranges")
+    assert "--range" not in proc.stderr and not out.exists()
+    # a plugin's family is probed at its middle even without --range
+    one_line_refusal(run_cli("sample-envs", "nancart", "-n", "2", "-o", str(out), env=plugin_families),
+                     "even at the middle of the family's own ranges")
+    assert not out.exists()
+    # the same range on the built-in family is written: the range itself was fine
     run_cli("sample-envs", "cartpole", "-n", "2", "-o", str(out), "--range", "length=0.2:0.3", check=True)
     assert out.exists()
+
+
+def test_a_plugin_family_that_cannot_make_its_env_is_refused_before_anything_is_written(tmp_path, plugin_families):
+    out = tmp_path / "inst.json"
+    one_line_refusal(run_cli("sample-envs", "unknownid", "-n", "2", "-o", str(out), env=plugin_families),
+                     "env family unknownid: gymnasium cannot make 'NoSuchCart-v9': NameNotFound")
+    assert "gymnasium.register" in run_cli("envs", "check", "unknownid", env=plugin_families).stderr
+    one_line_refusal(run_cli("envs", "check", "noneapply", env=plugin_families),
+                     "env family noneapply: its apply returned None, not the gymnasium Env it was given")
+    assert not out.exists()
+    # an instances file made for the built-in family, relabelled: train-source refuses before the zoo exists
+    run_cli("sample-envs", "cartpole", "-n", "1", "-o", str(out), check=True)
+    (tmp_path / "odd.json").write_text(out.read_text().replace('"family": "cartpole"', '"family": "unknownid"'))
+    one_line_refusal(run_cli("train-source", "--instances", str(tmp_path / "odd.json"), "--ids", "0", "--zoo",
+                             str(tmp_path / "z"), "--timesteps", "256", env=plugin_families), "gymnasium cannot make")
+    assert not (tmp_path / "z").exists()
+
+
+def test_envs_check_fails_a_parameter_that_changes_the_observation_space(plugin_families):
+    proc = run_cli("envs", "check", "padded", "--json", env=plugin_families)
+    assert proc.returncode == 1, proc.stderr
+    params = {p["name"]: p for p in json.loads(proc.stdout)["params"]}
+    assert params["length"]["changes_spaces"].startswith("observation space Box(")
+    assert all(p["changes_spaces"] is None and p["effective"] for n, p in params.items() if n != "length")
+    plain = run_cli("envs", "check", "padded", env=plugin_families)
+    assert "padded: check failed (changes the spaces: length)" in plain.stderr, plain.stderr
 
 
 def test_every_command_that_uses_an_instance_outside_the_ranges_probes_it(tmp_path):

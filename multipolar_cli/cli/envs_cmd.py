@@ -100,18 +100,25 @@ def envs_check(
         for c in ("parameter", "midpoint", "changed to", "effect", "max |obs difference|"):
             t.add_column(c, no_wrap=True)
         for p in result.params:
-            t.add_row(p.name, f"{p.base:g}", f"{p.changed:g}", "effective" if p.effective else "NO EFFECT",
-                      f"{p.max_obs_diff:.3g}")
+            effect = "CHANGES SPACES" if p.changes_spaces else "effective" if p.effective else "NO EFFECT"
+            t.add_row(p.name, f"{p.base:g}", f"{p.changed:g}", effect,
+                      "" if p.changes_spaces else f"{p.max_obs_diff:.3g}")
         out.print(t)
+        for p in result.params:
+            if p.changes_spaces:
+                out.print(Text(f"{p.name} changes the {p.changes_spaces}: a source of one instance cannot act "
+                               f"in another"))
         out.print(Text("same parameters, same trajectory: "
                        + ("yes" if result.deterministic else f"NO (differ by up to {result.replay_max_obs_diff:.3g})")))
         out.print(Text("instances isolated (another stepped in between): "
-                       + ("yes" if result.isolated else f"NO (differ by up to {result.isolation_max_obs_diff:.3g})")))
+                       + ("yes" if result.isolated else "not known (not deterministic)" if not result.deterministic
+                          else f"NO (differ by up to {result.isolation_max_obs_diff:.3g})")))
         out.print(Text("preset: " + ("valid" if result.preset_error is None else f"INVALID: {result.preset_error}")))
     if not result.ok:
         problems = [f"no effect: {', '.join(result.no_effect)}" if result.no_effect else "",
+                    f"changes the spaces: {', '.join(result.changing_spaces)}" if result.changing_spaces else "",
                     "" if result.deterministic else "not deterministic",
-                    "" if result.isolated else "instances share state",
+                    "" if result.isolated or not result.deterministic else "instances share state",
                     "" if result.preset_error is None else "invalid preset"]
         err.print(Text(f"{result.family}: check failed ({'; '.join(x for x in problems if x)})"))
         raise typer.Exit(1)

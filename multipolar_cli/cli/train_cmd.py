@@ -87,7 +87,7 @@ def train_source(
 
 
 BackendOpt = Annotated[str, typer.Option("--backend", help="Where runs train: local (a process pool on this "
-                                         "machine) or ray (Ray tasks on a cluster; pip install \"multipolar[ray]\").")]
+                                         "machine) or ray (Ray tasks on a cluster; pip install \"multipolar\\[ray]\").")]
 AddressOpt = Annotated[Optional[str], typer.Option("--address", help="With --backend ray: the cluster to use "
                                                    "(HEAD:6379, or auto for the one `ray start` began on this "
                                                    "machine); default: start a local Ray instance.")]
@@ -128,10 +128,13 @@ def _check_backend(backend: str, address: Optional[str], cpus_per_run: Optional[
 
 
 def _simulating(family, inst, instances_file: Path):
-    """`inst`, once a probe found it can be simulated (`envs.check.check_instance`)."""
+    """`inst`, once a probe found it can be simulated (`envs.check.check_instance`): outside the family's
+    ranges, and for a plugin's family everywhere (its env and `apply` are not the tool's code)."""
+    from multipolar_cli.envs import FAMILIES
     from multipolar_cli.envs.check import check_instance
 
-    check_instance(family, inst.params, inst.physics, f"instance {inst.id} of {instances_file}")
+    check_instance(family, inst.params, inst.physics, f"instance {inst.id} of {instances_file}",
+                   inside=not FAMILIES.registration(family.name).builtin)
     return inst
 
 
@@ -198,6 +201,8 @@ def transfer(
     if any(m != "mlp" for m in methods) and not source_ids:
         raise UserError("--sources is required for transfer methods (e.g. --sources a,b,c,d)")
     entries = resolve_all(source_ids, zoo_obj, family)
+    if methods == ["rpl"] and len(entries) > 1:
+        _warn(f"rpl uses one source, the first: {entries[0].meta.id}; the other {len(entries) - 1} are not used")
     targets = [_simulating(family, inst_set.get(t), instances_file) for t in parse_ints(target, "--target")]
     seeds = parse_ints(seed, "--seed")
     plan = []
@@ -269,8 +274,10 @@ def sweep(
     Example: multipolar sweep --instances zoo/instances/cartpole.json --targets 8-15 \\
     --methods mlp,rpl,a2t,multipolar --k 4 --source-sets 3 --seeds 1,2,3 --timesteps 100000 -j 2
 
-    Ablations and source quality: --methods multipolar,multipolar-fixed-agg,multipolar-no-aux-state \\
-    --designs 4-high,2-high-2-low,4-low --high-above 400 --low-below 100
+    Ablations and source quality (a high/low design needs both --high-above and --low-below):
+    multipolar sweep --instances zoo/instances/cartpole.json --targets 8-15 --k 4 \\
+    --methods mlp,multipolar,multipolar-fixed-agg,multipolar-no-aux-state \\
+    --designs random,4-high,2-high-2-low --high-above 400 --low-below 300 --dry-run
     """
     from multipolar_cli.errors import UserError
     from multipolar_cli.fileio import check_output_dir

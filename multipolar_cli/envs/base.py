@@ -122,8 +122,20 @@ class EnvFamily:
         """A new, independent env instance with these parameters applied (under `physics`)."""
         self.check_params(params)
         apply = self._apply(physics)
-        env = gym.make(self.env_id, **{**self.make_kwargs, **kwargs})
-        return apply(env, {k: float(v) for k, v in params.items()})
+        try:
+            env = gym.make(self.env_id, **{**self.make_kwargs, **kwargs})
+        except Exception as e:  # noqa: BLE001 - a plugin's env id or its constructor: one line naming the family
+            first = str(e).strip().splitlines()
+            hint = " (register it with gymnasium.register in the family's module)" \
+                if type(e).__name__ in ("NameNotFound", "NamespaceNotFound", "VersionNotFound") else ""
+            raise UserError(f"env family {self.name}: gymnasium cannot make {self.env_id!r}: {type(e).__name__}"
+                            f"{': ' + first[0][:200] if first else ''}{hint}") from None
+        out = apply(env, {k: float(v) for k, v in params.items()})
+        if not isinstance(out, gym.Env):
+            env.close()
+            raise UserError(f"env family {self.name}: its apply returned {'None' if out is None else described(out)}, not the gymnasium Env "
+                            f"it was given")
+        return out
 
 
 def check_value(p: Param, value: float, what: str = "value") -> None:

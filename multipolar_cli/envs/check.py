@@ -113,6 +113,9 @@ class ParamEffect:
     changed: float
     max_obs_diff: float  # largest |observation difference| over the rollout
     effective: bool
+    # what the changed parameter does to the spaces, e.g. "observation space Box(..., (2,)) -> Box(..., (4,))":
+    # sources of one instance then cannot act in another (None: the same spaces)
+    changes_spaces: str | None = None
 
 
 @dataclass(frozen=True)
@@ -140,8 +143,13 @@ class CheckResult:
         return [p.name for p in self.params if not p.effective]
 
     @property
+    def changing_spaces(self) -> list[str]:
+        return [p.name for p in self.params if p.changes_spaces is not None]
+
+    @property
     def ok(self) -> bool:
-        return not self.no_effect and self.deterministic and self.isolated and self.preset_error is None
+        return not self.no_effect and not self.changing_spaces and self.deterministic and self.isolated \
+            and self.preset_error is None
 
     def to_json(self) -> dict[str, Any]:
         def number(x: float) -> float | str:
@@ -179,7 +187,12 @@ def check_family(family: EnvFamily, steps: int = 100, seed: int = 0, physics: st
         for name in names:
             p = family.param(name)
             changed = {**base, name: p.low + CHANGED_AT * (p.high - p.low)}
-            traj = rollout(make(changed), plan, steps, seed)
+            env = make(changed)
+            moved = _space_change(reference_env, env)
+            if moved is not None:  # rollouts in other spaces do not compare
+                effects.append(ParamEffect(name, base[name], changed[name], float("nan"), True, moved))
+                continue
+            traj = rollout(env, plan, steps, seed)
             effects.append(ParamEffect(name, base[name], changed[name], max_diff(reference, traj),
                                        not same(reference, traj)))
         replay = rollout(make(base), plan, steps, seed)
@@ -201,6 +214,24 @@ def check_family(family: EnvFamily, steps: int = 100, seed: int = 0, physics: st
                        _exact_diff(reference, replay), _exact_diff(reference, interleaved), _preset_error(family))
 
 
+def _space_change(a: gym.Env, b: gym.Env) -> str | None:
+    """How b's spaces differ from a's where a source would notice: the observations' kind and shape, the
+    actions' kind, shape and bounds (what `zoo.store.check_fits` compares); None if they do not."""
+    def observed(s: gym.Space) -> tuple:
+        return type(s).__name__, s.shape
+
+    def acted(s: gym.Space) -> tuple:
+        box = isinstance(s, spaces.Box)
+        return type(s).__name__, s.shape, getattr(s, "n", None), \
+            (s.low.tolist(), s.high.tolist()) if box else None
+
+    if observed(a.observation_space) != observed(b.observation_space):
+        return f"observation space {a.observation_space} -> {b.observation_space}"
+    if acted(a.action_space) != acted(b.action_space):
+        return f"action space {a.action_space} -> {b.action_space}"
+    return None
+
+
 def _exact_diff(a: np.ndarray, b: np.ndarray) -> float:
     """0 for exactly the same trajectory, else its largest difference (never 0)."""
     if a.shape == b.shape and np.array_equal(a, b, equal_nan=True):
@@ -216,6 +247,22 @@ def _preset_error(family: EnvFamily) -> str | None:
     except UserError as e:
         return str(e)
     return None
+
+
+def observation_batch(env: gym.Env, n: int, seed: int = 0, every: int = 3) -> np.ndarray:
+    """(n, obs_dim) raw observations of `env` as a source sees them: the reset state, then every `every`-th
+    state under seeded random actions (a new episode where one ends)."""
+    plan = ActionPlan.draw(env.action_space, n * every, seed)
+    obs, _ = env.reset(seed=seed)
+    rows = [_flat(env, obs)]
+    for i in range(1, n * every):
+        obs, _, terminated, truncated, _ = env.step(plan.action(i, env.action_space))
+        if terminated or truncated:
+            obs, _ = env.reset()
+        if i % every == 0 and len(rows) < n:
+            rows.append(_flat(env, obs))
+    box = isinstance(env.observation_space, spaces.Box)
+    return np.asarray(rows, dtype=env.observation_space.dtype if box else np.float64)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -288,15 +335,16 @@ def probe_ranges(family: EnvFamily, ranges: Mapping[str, tuple[float, float]], n
                         f"no run could train there; narrow the range")
 
 
-def check_instance(family: EnvFamily, params: Mapping[str, float], physics: str, label: str) -> None:
+def check_instance(family: EnvFamily, params: Mapping[str, float], physics: str, label: str,
+                   inside: bool = False) -> None:
     """Refuse an instance outside the family's own ranges where the simulation fails (`simulation_fault`):
     a file written or edited by other means than `sample-envs`, which probes what it writes. Inside the
-    ranges, nothing to do."""
+    ranges nothing is probed, unless `inside` (a plugin family: its code is not the tool's)."""
     outside = {p.name: params[p.name] for p in family.params if not p.low <= params[p.name] <= p.high}
-    if not outside:
+    if not outside and not inside:
         return
     why = simulation_fault(family, params, physics)
     if why is not None:
         where = ", ".join(f"{k}={v:g}" for k, v in outside.items())
-        raise UserError(f"{label}: at {where} (outside {family.name}'s ranges) the simulation {why} under seeded "
-                        f"random actions: no run could train on it")
+        at_ = f" at {where} (outside {family.name}'s ranges)" if outside else ""
+        raise UserError(f"{label}:{at_} the simulation {why} under seeded random actions: no run could train on it")
