@@ -164,8 +164,9 @@ def leftovers(root: Path, failed_too: bool = True) -> list[Path]:
             if not _PARTIAL_NAME.search(d):
                 continue
             dirnames.remove(d)  # nothing inside a partial folder is looked at on its own
-            status = _status(p)
-            if "partial-replaced-" in d or owner_gone(p) or (failed_too and status == "failed"):
+            # a failed run is kept for inspection whether or not its process has ended
+            failed = _status(p) == "failed"
+            if "partial-replaced-" in d or (failed_too if failed else owner_gone(p)):
                 found.append(p)
         for f in filenames:
             p = Path(dirpath) / f

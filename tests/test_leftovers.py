@@ -48,6 +48,10 @@ def test_only_folders_of_ended_owners_and_stale_temp_files_are_leftovers(tmp_pat
         replaced.mkdir()  # an old run renamed away to be replaced: never anyone's work in progress
         failed = owned(tmp_path / "h.partial-00000008")
         (failed / "status.json").write_text(json.dumps({"status": "failed"}))
+        # a failed run of a command that has ended: kept for inspection too, unless asked (it was removed
+        # as a killed process's folder, with --keep-failed and by the next transfer into the folder)
+        failed_ended = owned(tmp_path / "n.partial-00000010", pid=dead_pid())
+        (failed_ended / "status.json").write_text(json.dumps({"status": "failed"}))
         # set-up folders of `make_owned_dir` (hidden, .tmp): by owner when they have one, else by age
         setup_dead = owned(tmp_path / ".i.partial-00000009.abcdefgh.tmp", pid=dead_pid())
         setup_young = tmp_path / ".j.partial-0000000a.abcdefgi.tmp"
@@ -80,7 +84,7 @@ def test_only_folders_of_ended_owners_and_stale_temp_files_are_leftovers(tmp_pat
 
         gone = {dead, reused, other_boot, replaced, setup_dead, setup_old, tmp_old}
         assert set(leftovers(tmp_path, failed_too=False)) == gone
-        assert set(leftovers(tmp_path, failed_too=True)) == gone | {failed}
+        assert set(leftovers(tmp_path, failed_too=True)) == gone | {failed, failed_ended}
         assert live.exists() and other_host.exists() and ownerless.exists() and sleepers.exists()
 
         proc = run_cli("clean", str(tmp_path), "--keep-failed")
@@ -88,7 +92,7 @@ def test_only_folders_of_ended_owners_and_stale_temp_files_are_leftovers(tmp_pat
         assert f"removed {len(gone)} leftover(s)" in proc.stderr
         assert not any(p.exists() for p in gone)
         assert {p.name for p in tmp_path.iterdir()} == {p.name for p in (
-            live, other_host, ownerless, failed, setup_young, tmp_young, sleepers, fifo, *foreign)} - {".index.abcdefgh.tmp",
+            live, other_host, ownerless, failed, failed_ended, setup_young, tmp_young, sleepers, fifo, *foreign)} - {".index.abcdefgh.tmp",
             "x.partial-0000000e"} | {".git", ".venv"}
         assert all(p.exists() for p in foreign)
     finally:
