@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Two ways to compare methods on CartPole's held-out targets 8-15 with the shipped zoo.
 #
-# 1. The README's table: one fixed source set (the first four sources) for every target, MLP vs RPL
+# 1. `transfer` with one fixed source set (cartpole-i0..i3-s1) for every target, MLP vs RPL
 #    (the first source) vs A2T vs MULTIPOLAR (K=4), three seeds, 100K steps (~45 min with -j 2).
 # 2. The paper's protocol: `sweep` draws random K=4 source sets per target from the zoo (seeded,
 #    resumable); add more --source-sets for a wider sample. Both report at 50K and 100K steps.

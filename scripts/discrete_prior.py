@@ -6,10 +6,14 @@ instance; on the states it visits the script prints, per run: the mean |logit ga
 F_aux (the gap between the best and the second-best action's logit), how often the argmax of F
 agrees with the argmax of F_agg alone, and the range of theta_agg.
 
-    .venv/bin/python scripts/discrete_prior.py results/table7/cartpole-original/cartpole-multipolar-k4-*
+    .venv/bin/python scripts/discrete_prior.py runs/table7/cartpole-original/cartpole-multipolar-k4-*
 
 It needs each run's trained weights (policy.safetensors), which the committed results/ folders do
-not keep: it reads the runs of a sweep made on this machine (the folders the sweep wrote into).
+not keep: run it on a local sweep that kept them, e.g. after `RUNS=runs/table7
+scripts/reproduce-table7.sh` (the folders the sweep wrote into). The figures in docs/method.md come
+from earlier run sets whose folders are gone: the 42 finished MULTIPOLAR runs of the first
+original-physics CartPole sweep (targets 8-18, 100K steps, 2026-12-16) and 16 MULTIPOLAR runs of
+an Acrobot sweep (targets 8-11, 200K steps).
 """
 
 from __future__ import annotations

@@ -29,7 +29,9 @@ class _PipelineOrder(TyperGroup):
 app = typer.Typer(
     name="multipolar",
     cls=_PipelineOrder,
-    help="Transfer RL from a zoo of frozen source policies (MULTIPOLAR, IJCAI 2020).",
+    help="Transfer RL from a zoo of frozen source policies (MULTIPOLAR, IJCAI 2020).\n\n"
+         "Example: multipolar transfer --instances zoo/instances/cartpole.json --target 8 "
+         "--sources cartpole-i2-s1,cartpole-i3-s1 --method mlp,multipolar --timesteps 30000 --runs runs/first",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
