@@ -68,6 +68,9 @@ def test_shipped_zoo_is_found_from_any_directory(tmp_path):
     assert {"cartpole", "acrobot"} <= envs
     assert sum(r["env"] == "cartpole" for r in rows) >= 8 and sum(r["env"] == "acrobot" for r in rows) >= 8
     assert len({(r["env"], r["physics"], r["instance_id"]) for r in rows}) == len(rows)  # distinct instances
+    # a mistyped MULTIPOLAR_ZOO is not an empty zoo
+    assert_user_error(run_cli("zoo", "list", env={"MULTIPOLAR_ZOO": str(tmp_path / "nope")}),
+                      f"zoo folder {tmp_path / 'nope'} does not exist (MULTIPOLAR_ZOO)")
 
 
 def test_transfer_and_report_end_to_end(tiny_zoo, tmp_path):

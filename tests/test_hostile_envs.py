@@ -177,6 +177,15 @@ def test_a_family_broken_at_its_own_middle_is_blamed_not_the_users_range(tmp_pat
     one_line_refusal(run_cli("sample-envs", "nancart", "-n", "2", "-o", str(out), env=plugin_families),
                      "even at the middle of the family's own ranges")
     assert not out.exists()
+    # an instance inside its own ranges, written for the built-in family: train-source probes a plugin's anyway
+    run_cli("sample-envs", "cartpole", "-n", "1", "-o", str(out), check=True)
+    (tmp_path / "nan.json").write_text(out.read_text().replace('"family": "cartpole"', '"family": "nancart"'))
+    one_line_refusal(run_cli("train-source", "--instances", str(tmp_path / "nan.json"), "--ids", "0", "--zoo",
+                             str(tmp_path / "z"), "--timesteps", "256", env=plugin_families),
+                     "instance 0 of " + str(tmp_path / "nan.json") + ": inside nancart's own ranges (the family, a "
+                     "plugin, cannot simulate it) the simulation gives NaN or infinite observations after 1 steps")
+    assert not (tmp_path / "z").exists()
+    out.unlink()
     # the same range on the built-in family is written: the range itself was fine
     run_cli("sample-envs", "cartpole", "-n", "2", "-o", str(out), "--range", "length=0.2:0.3", check=True)
     assert out.exists()

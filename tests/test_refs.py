@@ -115,9 +115,46 @@ def test_a_controller_is_tried_on_real_observations_before_it_acts(act, box, fra
     with pytest.raises(ControllerError) as e:
         preflight(_cartpole_controller(act, box), obs)
     assert fragment in str(e.value) and "\n" not in str(e.value)
-    preflight(_cartpole_controller(right_if_falling_right), obs)  # a good one passes, bools and (N,) boxes too
-    preflight(_cartpole_controller(lambda o: o[:, 2] > 0), obs)
-    preflight(_cartpole_controller(lambda o: o[:, 2] * 10.0, box=True), obs)
+
+
+def test_good_controllers_pass_the_preflight_and_nan_observations_blame_the_env(rng):
+    family = get_family("cartpole")
+    env = family.make(at(family, 0.5))
+    obs = observation_batch(env, PREFLIGHT_ROWS)
+    env.close()
+    w1, w2 = rng.normal(size=(4, 256)).astype(np.float32), rng.normal(size=(256, 1)).astype(np.float32) / 16
+    for act, box in [(right_if_falling_right, False), (lambda o: o[:, 2] > 0, False),  # bools
+                     (lambda o: (o[:, 2:3] > 0).astype(np.int32), False),  # (N, 1) int32
+                     (lambda o: o[:, 2] * 10.0, True),  # (N,) for D = 1, clipped
+                     (lambda o: np.full((len(o), 1), 1e300), True),  # finite in float64: the bound, not inf
+                     # a float32 MLP: BLAS rounds a batch and a single row differently, within the tolerance
+                     (lambda o: np.tanh(np.tanh(o.astype(np.float32) @ w1) @ w2), True)]:
+        preflight(_cartpole_controller(act, box), obs)
+    np.testing.assert_array_equal(_cartpole_controller(lambda o: np.full((len(o), 1), 1e300), True).actions(obs),
+                                  np.ones((PREFLIGHT_ROWS, 1), np.float32))
+    nan = obs.copy()
+    nan[3, 0] = np.nan
+    with pytest.raises(UserError) as e:  # NaN states make any controller fail: the simulation's fault
+        _cartpole_controller(lambda o: np.full(len(o), 0.5)).actions(nan)
+    assert not isinstance(e.value, ControllerError) and str(e.value).startswith(
+        "the environment gave NaN or infinite observations (controller c then returned non-integer discrete")
+
+
+def test_rpl_is_not_refused_for_a_source_it_does_not_use(tiny_zoo):
+    from multipolar_cli.envs.instances import read
+    from multipolar_cli.training.jobs import check_sources
+
+    family = get_family("cartpole")
+    target = read(tiny_zoo["cartpole"]).get(5)
+    good, = resolve("cartpole-i0-s1", Zoo(tiny_zoo["zoo"]), family)
+    broken, = resolve("py:tests.test_refs:FLAKY", Zoo(tiny_zoo["zoo"]), family)
+    os.environ["FLAKY_BROKEN"] = "1"
+    try:
+        check_sources(family, target, [good, broken], "rpl")
+        with pytest.raises(ControllerError, match="controller flaky failed"):
+            check_sources(family, target, [good, broken], "multipolar")
+    finally:
+        del os.environ["FLAKY_BROKEN"]
 
 
 FLAKY = Controller("flaky", family="cartpole", observation_shape=(4,), action_space=spaces.Discrete(2),

@@ -37,8 +37,8 @@ def zoo_list(
     if env is not None:
         get_family(env)
     z = Zoo(zoo)
-    if zoo is not None and not z.root.is_dir():
-        raise UserError(f"zoo folder {z.root} does not exist")
+    if not z.root.is_dir():  # a mistyped --zoo or MULTIPOLAR_ZOO is not an empty zoo
+        raise UserError(f"zoo folder {z.root} does not exist" + (" (MULTIPOLAR_ZOO)" if zoo is None else ""))
     problems: list[str] = []
     rows = [summary(m) for m in z.list(env, problems)]
     for p in problems:  # one bad file should not hide the rest of the zoo
@@ -106,7 +106,7 @@ def zoo_evaluate(
     Example: multipolar zoo evaluate cartpole-i0-s1,cartpole-i1-s1 --episodes 10
     """
     from multipolar_cli.deploy.evaluate import compare
-    from multipolar_cli.envs import get_family, instances
+    from multipolar_cli.envs import FAMILIES, get_family, instances
     from multipolar_cli.envs.check import check_instance
     from multipolar_cli.errors import UserError
     from multipolar_cli.zoo.refs import resolve_all
@@ -129,9 +129,10 @@ def zoo_evaluate(
     where = [(e, inst.params if inst is not None else e.meta.instance.params,
               inst.physics if inst is not None else e.meta.instance.physics) for e in entries]
     for e, params, physics in where:  # every source checked against its env before any episode runs
-        check_fits(get_family(e.meta.family), params, [e], physics)
-        check_instance(get_family(e.meta.family), params, physics, f"instance {inst.id} of {instances_file}"
-                       if inst is not None else f"the own instance of source {e.meta.id}")
+        family = get_family(e.meta.family)
+        check_instance(family, params, physics, f"instance {inst.id} of {instances_file}" if inst is not None
+                       else f"the own instance of source {e.meta.id}", inside=not FAMILIES.registration(family.name).builtin)
+        check_fits(family, params, [e], physics)
     rows = []
     for e, params, physics in where:
         family = get_family(e.meta.family)

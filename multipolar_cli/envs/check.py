@@ -188,7 +188,8 @@ def check_family(family: EnvFamily, steps: int = 100, seed: int = 0, physics: st
             p = family.param(name)
             changed = {**base, name: p.low + CHANGED_AT * (p.high - p.low)}
             env = make(changed)
-            moved = _space_change(reference_env, env)
+            low_end = make({**base, name: p.low + (1 - CHANGED_AT) * (p.high - p.low)})
+            moved = _space_change(reference_env, env) or _space_change(reference_env, low_end)
             if moved is not None:  # rollouts in other spaces do not compare
                 effects.append(ParamEffect(name, base[name], changed[name], float("nan"), True, moved))
                 continue
@@ -218,7 +219,7 @@ def _space_change(a: gym.Env, b: gym.Env) -> str | None:
     """How b's spaces differ from a's where a source would notice: the observations' kind and shape, the
     actions' kind, shape and bounds (what `zoo.store.check_fits` compares); None if they do not."""
     def observed(s: gym.Space) -> tuple:
-        return type(s).__name__, s.shape
+        return type(s).__name__, s.shape, getattr(s, "n", None)
 
     def acted(s: gym.Space) -> tuple:
         box = isinstance(s, spaces.Box)
@@ -346,5 +347,6 @@ def check_instance(family: EnvFamily, params: Mapping[str, float], physics: str,
     why = simulation_fault(family, params, physics)
     if why is not None:
         where = ", ".join(f"{k}={v:g}" for k, v in outside.items())
-        at_ = f" at {where} (outside {family.name}'s ranges)" if outside else ""
+        at_ = f" at {where} (outside {family.name}'s ranges)" if outside else \
+            f" inside {family.name}'s own ranges (the family, a plugin, cannot simulate it)"
         raise UserError(f"{label}:{at_} the simulation {why} under seeded random actions: no run could train on it")

@@ -361,8 +361,9 @@ def check_sources(family: EnvFamily, target: Instance, entries: Sequence[Source]
     ids = [e.meta.id for e in entries]
     if len(set(ids)) != len(ids):
         raise UserError(f"--sources lists {next(i for i in ids if ids.count(i) > 1)} more than once")
-    check_fits(family, target.params, entries, target.physics)
-    for e in entries:
+    used = sources_for(method, entries)  # rpl's unused sources are not its to refuse
+    check_fits(family, target.params, used, target.physics)
+    for e in used:
         m = e.meta
         if m.instance is None:  # a controller: not trained on any instance
             continue

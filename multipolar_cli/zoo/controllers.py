@@ -1,8 +1,6 @@
 """Python controllers as sources: a hand-written deterministic policy is a batched callable.
 
     from gymnasium import spaces
-
-from multipolar_cli.errors import UserError
     from multipolar_cli.zoo.controllers import Controller
 
     def balance(obs):                      # (N, 4) observations -> (N,) actions
@@ -54,6 +52,12 @@ class Controller:
             raise ValueError(f"controller {self.name}: box action bounds must be finite")
         if len(self.observation_shape) != 1 or self.observation_shape[0] < 1:
             raise ValueError(f"controller {self.name}: observation_shape must be (obs_dim,)")
+        # what `actions` reads on every env step, worked out once (the dataclass is frozen)
+        box = isinstance(self.action_space, spaces.Box)
+        object.__setattr__(self, "_dim", int(np.prod(self.action_space.shape)) if box else int(self.action_space.n))
+        if box:
+            object.__setattr__(self, "_low", self.action_space.low.astype(np.float64).reshape(-1))
+            object.__setattr__(self, "_high", self.action_space.high.astype(np.float64).reshape(-1))
 
     @property
     def obs_dim(self) -> int:
@@ -65,7 +69,7 @@ class Controller:
 
     @property
     def action_dim(self) -> int:
-        return int(self.action_space.n) if self.discrete else int(np.prod(self.action_space.shape))
+        return self._dim
 
     def actions(self, obs: np.ndarray) -> np.ndarray:
         """(N, obs_dim) -> (N, D) float32: one-hot for discrete actions, clipped to the bounds for box ones.
@@ -76,29 +80,43 @@ class Controller:
             first = str(e).strip().splitlines()
             hint = " (its observations are read-only: a controller must not change them)" \
                 if isinstance(e, ValueError) and "read-only" in str(e) else ""
-            raise ControllerError(f"controller {self.name} failed: {type(e).__name__}"
-                                  f"{': ' + first[0][:200] if first else ''}{hint}") from None
-        n = len(obs)
+            self._refuse(obs, f"failed: {type(e).__name__}{': ' + first[0][:200] if first else ''}{hint}")
+        n, d = len(obs), self._dim
         if a.dtype.kind not in "biuf":  # None, strings, objects, complex numbers: not actions
             what = "None" if a.dtype == object and a.ndim == 0 and a.item() is None else \
                 "complex numbers" if a.dtype.kind == "c" else f"values of dtype {a.dtype} (not numbers)"
-            raise ControllerError(f"controller {self.name} returned {what} for {n} observations")
-        want = (n,) if self.discrete else (n, self.action_dim)
-        if a.size != int(np.prod(want)) or (a.ndim and a.shape[0] != n):
-            raise ControllerError(f"controller {self.name} returned an array of shape {a.shape} for {n} observations, "
-                                  f"not {want}{' or (N,)' if not self.discrete and self.action_dim == 1 else ''}")
-        if self.discrete:
+            self._refuse(obs, f"returned {what} for {n} observations")
+        discrete = self._low is None
+        if a.size != (n if discrete else n * d) or (a.ndim and a.shape[0] != n):
+            want = (n,) if discrete else (n, d)
+            self._refuse(obs, f"returned an array of shape {a.shape} for {n} observations, not {want}"
+                              f"{' or (N,)' if not discrete and d == 1 else ''}")
+        if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+            self._refuse(obs, "returned a NaN or infinite action")
+        if discrete:
             a = a.reshape(n)
             if a.dtype.kind == "f" and not np.all(a == np.round(a)):
-                raise ControllerError(f"controller {self.name} returned non-integer discrete actions")
-            idx = a.astype(np.int64)
-            if np.any((idx < 0) | (idx >= self.action_dim)):
-                raise ControllerError(f"controller {self.name} returned an action outside 0..{self.action_dim - 1}")
-            return np.eye(self.action_dim, dtype=np.float32)[idx]
-        a = a.reshape(n, self.action_dim).astype(np.float32)
-        if not np.all(np.isfinite(a)):
-            raise ControllerError(f"controller {self.name} returned a NaN or infinite action")
-        return np.clip(a, self.action_space.low.astype(np.float32), self.action_space.high.astype(np.float32))
+                self._refuse(obs, "returned non-integer discrete actions")
+            if np.any((a < 0) | (a >= d)):
+                self._refuse(obs, f"returned an action outside 0..{d - 1}")
+            return np.eye(d, dtype=np.float32)[a.astype(np.int64)]
+        # clipped before the cast: a finite float64 beyond float32's range is a bound, not infinity
+        return np.clip(a.reshape(n, d), self._low, self._high).astype(np.float32)
+
+    _low = None  # box bounds as float64 (set in __post_init__); None for discrete actions
+    _high = None
+
+    def _refuse(self, obs: np.ndarray, what: str) -> None:
+        """Raise for `what` the controller did: the env's fault if the observations it got were not finite
+        (a simulation out of range), else the controller's."""
+        try:
+            finite = bool(np.all(np.isfinite(obs)))
+        except TypeError:
+            finite = True
+        if not finite:
+            raise UserError(f"the environment gave NaN or infinite observations (controller {self.name} then {what}):"
+                            f" its parameters may take the simulation out of range") from None
+        raise ControllerError(f"controller {self.name} {what}") from None
 
 
 class ControllerError(UserError):
@@ -123,8 +141,9 @@ def preflight(controller: Controller, obs: np.ndarray) -> None:
                               f"the observation, without randomness or state)")
     for i in range(len(obs)):
         alone = controller.actions(obs[i:i + 1])[0]
+        # a box controller's float arithmetic (BLAS) may round by the batch's shape: a tolerance of its range
         same = np.array_equal(alone, batch[i]) if controller.discrete else \
-            np.allclose(alone, batch[i], rtol=1e-5, atol=1e-6)
+            np.allclose(alone, batch[i], rtol=1e-4, atol=1e-4 * float(np.max(controller._high - controller._low)))
         if not same:
             raise ControllerError(f"controller {controller.name} acts on observation {i} alone differently than "
                                   f"within a batch of {len(obs)}: act must map each row of its (N, "

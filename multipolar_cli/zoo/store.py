@@ -337,7 +337,11 @@ def check_fits(family: Any, params: dict[str, float], entries: Sequence[ZooEntry
         if code:
             from multipolar_cli.envs.check import observation_batch
 
-            obs = observation_batch(env, PREFLIGHT_ROWS)
+            try:
+                obs = observation_batch(env, PREFLIGHT_ROWS)
+            except Exception as e:  # noqa: BLE001 - the simulator's own refusal (a probe names where, elsewhere)
+                raise UserError(f"{family.name}: the simulation fails ({type(e).__name__}) while collecting the "
+                                f"observations to try controller {code[0].name} on") from None
             for controller in code:
                 preflight(controller, obs)
     finally:
