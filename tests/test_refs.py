@@ -157,8 +157,14 @@ def test_rpl_is_not_refused_for_a_source_it_does_not_use(tiny_zoo):
         del os.environ["FLAKY_BROKEN"]
 
 
-FLAKY = Controller("flaky", family="cartpole", observation_shape=(4,), action_space=spaces.Discrete(2),
-                   act=lambda o: _raise(o) if os.environ.get("FLAKY_BROKEN") else right_if_falling_right(o))
+def _flaky(obs):
+    """Breaks, or swaps its actions (as an edit to a module it imports would), as the environment says."""
+    if os.environ.get("FLAKY_BROKEN"):
+        _raise(obs)
+    return 1 - right_if_falling_right(obs) if os.environ.get("FLAKY_SWAPPED") else right_if_falling_right(obs)
+
+
+FLAKY = Controller("flaky", family="cartpole", observation_shape=(4,), action_space=spaces.Discrete(2), act=_flaky)
 
 
 def test_a_failing_controller_is_one_line_before_training_and_in_evaluate(tiny_zoo, tmp_path):
@@ -177,6 +183,13 @@ def test_a_failing_controller_is_one_line_before_training_and_in_evaluate(tiny_z
     assert proc.returncode == 2 and proc.stderr.strip() == \
         "error: controller flaky failed: RuntimeError: encoder offline", proc.stderr
     assert run_cli("evaluate", str(run), "--episodes", "1", "--trust-code").returncode == 0
+    # its module is unchanged, but it acts otherwise: the actions the run recorded tell
+    tried = json.loads((run / "config.json").read_text())["sources"][1]["tried_on"]
+    assert len(tried["observations"]) == len(tried["actions"]) == PREFLIGHT_ROWS and tried["dtype"] == "float32"
+    proc = run_cli("evaluate", str(run), "--episodes", "1", "--trust-code", env={"FLAKY_SWAPPED": "1"})
+    assert proc.returncode == 2 and "source flaky (py:tests.test_refs:FLAKY) acts differently than when this run " \
+        "was trained, on the 8 observations it recorded: its code, or a module it imports, changed" \
+        in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
 
 
 def test_py_reference_records_its_code_identity():

@@ -34,6 +34,7 @@ from multipolar_cli.training.heads import ALL_METHODS, PRE_TANH_LIMIT, Multipola
 from multipolar_cli.training.policies import MultipolarPolicy, MultipolarSACPolicy
 from multipolar_cli.zoo.sources import SourceActions, SourceBank, normalize_obs
 from multipolar_cli.zoo.refs import rebuild
+from multipolar_cli.zoo.controllers import PREFLIGHT_ROWS, Controller, same_actions
 from multipolar_cli.zoo.store import ID_PATTERN, Zoo, tensors_hash
 
 
@@ -269,6 +270,33 @@ def _check_meta(meta: dict[str, Any], path: Path, zoo: str | Path | None) -> Non
         text("zoo", meta.get("zoo"))
 
 
+def _check_controllers_act_as_recorded(sources: list, meta: dict[str, Any], label: str) -> None:
+    """A controller's hash covers its own module file, not the modules it imports: the run also recorded
+    the observations it was tried on and its actions there (`training.jobs.make_transfer_job`),
+    replayed here. Runs of earlier versions recorded none."""
+    for src, rec in zip(sources, meta["sources"]):
+        tried = rec.get("tried_on")
+        if tried is None or not isinstance(src.actor, Controller):
+            continue
+        malformed = UserError(f"{label}: malformed metadata, source {src.id}'s tried_on is not the observations "
+                              f"and actions of a run")
+        if not (isinstance(tried, dict) and tried.get("dtype") in ("float32", "float64")):
+            raise malformed
+        try:
+            obs = np.asarray(tried["observations"], dtype=tried["dtype"])
+            recorded = np.asarray(tried["actions"], dtype=np.float64)
+        except (KeyError, TypeError, ValueError, OverflowError):
+            raise malformed from None
+        if not (obs.ndim == 2 and 1 <= len(obs) <= PREFLIGHT_ROWS and obs.shape[1] == src.actor.obs_dim
+                and np.all(np.isfinite(obs))):
+            raise malformed
+        obs.flags.writeable = False
+        if not same_actions(src.actor, src.actor.actions(obs), recorded):
+            raise UserError(f"{label}: source {src.id} ({rec.get('ref', src.ref)}) acts differently than when this run "
+                            f"was trained, on the {len(obs)} observations it recorded: its code, or a module it "
+                            f"imports, changed")
+
+
 def _build(meta: dict[str, Any], tensors: dict[str, th.Tensor], zoo: str | Path | None, trust_code: bool,
            label: str) -> Target:
     family = get_family(meta["env"])
@@ -286,6 +314,7 @@ def _build(meta: dict[str, Any], tensors: dict[str, th.Tensor], zoo: str | Path 
         raise ValueError("obs_norm.mean and obs_norm.var are not the observation's statistics")
     if method != "mlp":
         sources = rebuild(meta["sources"], Zoo(zoo if zoo is not None else meta["zoo"]), family, trust_code)
+        _check_controllers_act_as_recorded(sources, meta, label)
         bank = SourceBank([src.actor for src in sources])
         obs_space = SourceActions.spaces(obs_space, act_space, bank)
     kwargs: dict[str, Any] = {"net_arch": list(cfg.net_arch), "activation_fn": ACTIVATIONS[cfg.activation]}

@@ -44,7 +44,8 @@ from multipolar_cli.training.policies import MultipolarPolicy, MultipolarSACPoli
 from multipolar_cli.training.ppo import PPO
 from multipolar_cli.zoo.sources import SourceActions, SourceActor, SourceBank
 from multipolar_cli.zoo.refs import Source, rebuild, zoo_sources
-from multipolar_cli.zoo.store import Zoo, ZooEntry, check_fits, env_spaces, save_source, tensors_hash
+from multipolar_cli.zoo.controllers import Controller
+from multipolar_cli.zoo.store import Zoo, ZooEntry, check_fits, env_spaces, preflight_observations, save_source, tensors_hash
 
 # ----------------------------------------------------------------------------------------------
 # environments and models
@@ -411,10 +412,17 @@ def make_transfer_job(family: EnvFamily, target: Instance, method: str, seed: in
     meta: dict[str, Any] = {"instances_file": instances_file}
     if design is not None and method != "mlp":
         meta["design"] = design
+    records = [e.record() for e in used]
+    code = [i for i, e in enumerate(used) if isinstance(e.actor, Controller)]
+    if code:  # what a controller does, for `load_target` to compare: its module's hash does not pin that
+        obs = preflight_observations(family, target.params, target.physics)
+        for i in code:
+            records[i]["tried_on"] = {"dtype": str(obs.dtype), "observations": obs.tolist(),
+                                      "actions": used[i].actor.actions(obs).tolist()}
     return TransferJob(
         family=family.name, instance=target.model_dump(), method=method, seed=seed, config=config,
         sources=ids, source_hashes=hashes, zoo=str(zoo.root), runs=str(runs), name=name,
-        meta=meta, overwrite=overwrite, source_records=[e.record() for e in used],
+        meta=meta, overwrite=overwrite, source_records=records,
     )
 
 

@@ -140,11 +140,19 @@ def preflight(controller: Controller, obs: np.ndarray) -> None:
                               f"{len(obs)} observations gave different actions (a source must be a function of "
                               f"the observation, without randomness or state)")
     for i in range(len(obs)):
-        alone = controller.actions(obs[i:i + 1])[0]
-        # a box controller's float arithmetic (BLAS) may round by the batch's shape: a tolerance of its range
-        same = np.array_equal(alone, batch[i]) if controller.discrete else \
-            np.allclose(alone, batch[i], rtol=1e-4, atol=1e-4 * float(np.max(controller._high - controller._low)))
-        if not same:
+        if not same_actions(controller, controller.actions(obs[i:i + 1])[0], batch[i]):
             raise ControllerError(f"controller {controller.name} acts on observation {i} alone differently than "
                                   f"within a batch of {len(obs)}: act must map each row of its (N, "
                                   f"{controller.obs_dim}) input on its own")
+
+
+def same_actions(controller: Controller, a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two of `controller`'s outputs (`actions`) are the same actions: exactly for discrete ones;
+    for box ones within 1e-4 of the action range, as float arithmetic (BLAS) rounds by the batch's shape
+    and by the CPU."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a.shape != b.shape:
+        return False
+    if controller.discrete:
+        return bool(np.array_equal(a, b))
+    return bool(np.allclose(a, b, rtol=1e-4, atol=1e-4 * float(np.max(controller._high - controller._low))))

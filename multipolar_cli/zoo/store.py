@@ -348,6 +348,20 @@ def check_fits(family: Any, params: dict[str, float], entries: Sequence[ZooEntry
         env.close()
 
 
+def preflight_observations(family: Any, params: dict[str, float], physics: str = DEFAULT_PHYSICS) -> np.ndarray:
+    """The observations `check_fits` tries controllers on (this env's reset state and states under
+    seeded random actions), read-only."""
+    from multipolar_cli.envs.check import observation_batch
+
+    env = family.make(params, physics)
+    try:
+        obs = observation_batch(env, PREFLIGHT_ROWS)
+    finally:
+        env.close()
+    obs.flags.writeable = False
+    return obs
+
+
 def _space_text(s: SpaceSpec) -> str:
     return f"Discrete({s.n})" if s.kind == "discrete" else f"Box{tuple(s.shape)} [{s.low}, {s.high}]"
 
