@@ -81,8 +81,9 @@ def envs_check(
     """Check that each parameter of a family changes the dynamics (exit code 1 if one does not).
 
     Rolls the env out at the ranges' midpoints and with each parameter at 90 % of its range, with the
-    same actions and seed, and compares the observations; also that the same parameters replay
-    exactly (alone and with another instance stepped in between) and that the preset is valid.
+    same actions and seed, and compares the observations; also that no parameter changes the spaces
+    (at 10 % or 90 % of its range), that the same parameters replay exactly (alone and with another
+    instance stepped in between) and that the preset is valid.
 
     Example: multipolar envs check cartpole --steps 100
     """
