@@ -130,11 +130,9 @@ def _check_backend(backend: str, address: Optional[str], cpus_per_run: Optional[
 def _simulating(family, inst, instances_file: Path):
     """`inst`, once a probe found it can be simulated (`envs.check.check_instance`): outside the family's
     ranges, and for a plugin's family everywhere (its env and `apply` are not the tool's code)."""
-    from multipolar_cli.envs import FAMILIES
     from multipolar_cli.envs.check import check_instance
 
-    check_instance(family, inst.params, inst.physics, f"instance {inst.id} of {instances_file}",
-                   inside=not FAMILIES.registration(family.name).builtin)
+    check_instance(family, inst.params, inst.physics, f"instance {inst.id} of {instances_file}")
     return inst
 
 

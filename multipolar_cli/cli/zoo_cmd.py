@@ -106,7 +106,7 @@ def zoo_evaluate(
     Example: multipolar zoo evaluate cartpole-i0-s1,cartpole-i1-s1 --episodes 10
     """
     from multipolar_cli.deploy.evaluate import compare
-    from multipolar_cli.envs import FAMILIES, get_family, instances
+    from multipolar_cli.envs import get_family, instances
     from multipolar_cli.envs.check import check_instance
     from multipolar_cli.errors import UserError
     from multipolar_cli.zoo.refs import resolve_all
@@ -131,7 +131,7 @@ def zoo_evaluate(
     for e, params, physics in where:  # every source checked against its env before any episode runs
         family = get_family(e.meta.family)
         check_instance(family, params, physics, f"instance {inst.id} of {instances_file}" if inst is not None
-                       else f"the own instance of source {e.meta.id}", inside=not FAMILIES.registration(family.name).builtin)
+                       else f"the own instance of source {e.meta.id}")
         check_fits(family, params, [e], physics)
     rows = []
     for e, params, physics in where:

@@ -336,13 +336,20 @@ def probe_ranges(family: EnvFamily, ranges: Mapping[str, tuple[float, float]], n
                         f"no run could train there; narrow the range")
 
 
-def check_instance(family: EnvFamily, params: Mapping[str, float], physics: str, label: str,
-                   inside: bool = False) -> None:
-    """Refuse an instance outside the family's own ranges where the simulation fails (`simulation_fault`):
-    a file written or edited by other means than `sample-envs`, which probes what it writes. Inside the
-    ranges nothing is probed, unless `inside` (a plugin family: its code is not the tool's)."""
+def is_plugin(family: EnvFamily) -> bool:
+    """Whether `family` is a plugin's: its env and `apply` are not the tool's code, so its instances are
+    probed inside its ranges too."""
+    from multipolar_cli.envs import FAMILIES
+
+    return not FAMILIES.registration(family.name).builtin
+
+
+def check_instance(family: EnvFamily, params: Mapping[str, float], physics: str, label: str) -> None:
+    """Refuse an instance where the simulation fails (`simulation_fault`): outside the family's own ranges
+    (a file written or edited by other means than `sample-envs`, which probes what it writes), and any
+    instance of a plugin's family. A built-in family inside its ranges is not probed."""
     outside = {p.name: params[p.name] for p in family.params if not p.low <= params[p.name] <= p.high}
-    if not outside and not inside:
+    if not outside and not is_plugin(family):
         return
     why = simulation_fault(family, params, physics)
     if why is not None:

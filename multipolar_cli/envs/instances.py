@@ -13,7 +13,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from multipolar_cli import __version__
-from multipolar_cli.envs import DEFAULT_PHYSICS, FAMILIES, get_family
+from multipolar_cli.envs import DEFAULT_PHYSICS, get_family
 from multipolar_cli.envs.base import check_value
 from multipolar_cli.errors import UserError
 from multipolar_cli.fileio import atomic_write_text
@@ -120,11 +120,11 @@ def sample(family_name: str, n: int, seed: int, overrides: Sequence[str] = (),
         ranges[name] = (low, high)
     paper = family.default_ranges()
     given = [p.name for p in family.params if ranges[p.name] != paper[p.name]]
+    from multipolar_cli.envs.check import is_plugin, probe_ranges
+
     # the family's own ranges are its author's to vouch for, a user's may reach where nothing can; a plugin's
     # family is probed at least at its middle (an env id gymnasium does not know, an `apply` that fails)
-    if given or not FAMILIES.registration(family.name).builtin:
-        from multipolar_cli.envs.check import probe_ranges
-
+    if given or is_plugin(family):
         probe_ranges(family, ranges, given, physics)
     rng = np.random.default_rng(seed)
     # One column per parameter, in table order: adding instances (larger n) keeps the first ones.

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import NoReturn
 
 import numpy as np
 from gymnasium import spaces
@@ -106,7 +107,7 @@ class Controller:
     _low = None  # box bounds as float64 (set in __post_init__); None for discrete actions
     _high = None
 
-    def _refuse(self, obs: np.ndarray, what: str) -> None:
+    def _refuse(self, obs: np.ndarray, what: str) -> NoReturn:
         """Raise for `what` the controller did: the env's fault if the observations it got were not finite
         (a simulation out of range), else the controller's."""
         try:

@@ -322,40 +322,33 @@ def check_fits(family: Any, params: dict[str, float], entries: Sequence[ZooEntry
     """Refuse a source of another family, or one whose spaces are not the env's, before it acts; and
     a Python controller that does not act on the env's real observations as a source must
     (`controllers.preflight`)."""
-    env = family.make(params, physics)
-    try:
-        obs_spec, act_spec = SpaceSpec.of(env.observation_space, bounds=False), SpaceSpec.of(env.action_space, bounds=True)
-        for e in entries:
-            m = e.meta
-            if m.family != family.name:
-                raise UserError(f"source {m.id} is from env {m.family}, the target is {family.name}")
-            if m.observation_space != obs_spec:
-                raise UserError(f"source {m.id} observes {m.observation_space.shape}, the env gives {obs_spec.shape}")
-            if m.action_space != act_spec:
-                raise UserError(f"source {m.id} acts in {_space_text(m.action_space)}, the env takes {_space_text(act_spec)}")
-        code = [e.actor for e in entries if isinstance(e.actor, Controller)]
-        if code:
-            from multipolar_cli.envs.check import observation_batch
-
-            try:
-                obs = observation_batch(env, PREFLIGHT_ROWS)
-            except Exception as e:  # noqa: BLE001 - the simulator's own refusal (a probe names where, elsewhere)
-                raise UserError(f"{family.name}: the simulation fails ({type(e).__name__}) while collecting the "
-                                f"observations to try controller {code[0].name} on") from None
-            for controller in code:
-                preflight(controller, obs)
-    finally:
-        env.close()
+    obs_spec, act_spec = env_spaces(family, params, physics)
+    for e in entries:
+        m = e.meta
+        if m.family != family.name:
+            raise UserError(f"source {m.id} is from env {m.family}, the target is {family.name}")
+        if m.observation_space != obs_spec:
+            raise UserError(f"source {m.id} observes {m.observation_space.shape}, the env gives {obs_spec.shape}")
+        if m.action_space != act_spec:
+            raise UserError(f"source {m.id} acts in {_space_text(m.action_space)}, the env takes {_space_text(act_spec)}")
+    code = [e.actor for e in entries if isinstance(e.actor, Controller)]
+    if code:
+        obs = preflight_observations(family, params, physics)
+        for controller in code:
+            preflight(controller, obs)
 
 
 def preflight_observations(family: Any, params: dict[str, float], physics: str = DEFAULT_PHYSICS) -> np.ndarray:
-    """The observations `check_fits` tries controllers on (this env's reset state and states under
-    seeded random actions), read-only."""
+    """The observations controllers are tried on (`check_fits`) and a run records their actions on:
+    this env's reset state and states under seeded random actions, read-only."""
     from multipolar_cli.envs.check import observation_batch
 
     env = family.make(params, physics)
     try:
         obs = observation_batch(env, PREFLIGHT_ROWS)
+    except Exception as e:  # noqa: BLE001 - the simulator's own refusal (a probe names where, elsewhere)
+        raise UserError(f"{family.name}: the simulation fails ({type(e).__name__}) while collecting the "
+                        f"observations to try controllers on") from None
     finally:
         env.close()
     obs.flags.writeable = False
