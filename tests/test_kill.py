@@ -19,10 +19,10 @@ from tests.conftest import run_cli
 TINY = ["--timesteps", "256", "--set", "n_envs=2", "--set", "n_steps=64", "--set", "batch_size=64"]
 
 
-def start(args: list[str]) -> subprocess.Popen:
+def start(args: list[str], stderr=subprocess.DEVNULL) -> subprocess.Popen:
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
     return subprocess.Popen([sys.executable, "-m", "multipolar_cli", *args], env=env, start_new_session=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                            stdout=subprocess.DEVNULL, stderr=stderr)
 
 
 def gone(pgid: int, timeout: float = 10.0) -> bool:
@@ -100,14 +100,16 @@ def test_sigkill_at_random_moments(tiny_zoo, tmp_path, overwrite):
 
 
 def test_sigterm_cleans_up_like_ctrl_c(tiny_zoo, tmp_path):
-    runs = tmp_path / "runs"
+    runs, log = tmp_path / "runs", tmp_path / "stderr.txt"  # (a file: a full pipe would block the process)
     proc = start(["transfer", "--instances", str(tiny_zoo["cartpole"]), "--target", "4,5", "--method", "mlp",
-                  "--seed", "1,2", "--runs", str(runs), "-j", "2", "--timesteps", "20000"])
+                  "--seed", "1,2", "--runs", str(runs), "-j", "2", "--timesteps", "20000"], stderr=log.open("wb"))
     deadline = time.monotonic() + 120
     while not (runs.is_dir() and any(".partial" in d.name for d in runs.iterdir())):
         assert time.monotonic() < deadline and proc.poll() is None
         time.sleep(0.2)
     os.kill(proc.pid, signal.SIGTERM)  # the parent alone, as a scheduler or `kill` does
     assert proc.wait(timeout=60) == 143
+    assert log.read_text().splitlines()[-1] == (
+        "terminated (unfinished runs were removed; finished ones are kept)")
     assert gone(proc.pid)
     assert not [d for d in runs.iterdir() if ".partial" in d.name]

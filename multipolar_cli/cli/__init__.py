@@ -25,6 +25,13 @@ from multipolar_cli.cli.common import _early_ci, app, err
 
 _signal: list[int] = []  # the terminating signal received, if any
 
+# what an interrupted command leaves, said after "interrupted" by the commands that train
+_INTERRUPTED = {
+    "transfer": " (unfinished runs were removed; finished ones are kept)",
+    "sweep": " (unfinished runs were removed; finished ones are kept: rerun the same command to resume)",
+    "train-source": " (sources already trained are kept; rerun the same command to train the rest)",
+}
+
 
 def _on_sigterm(signum: int, frame: object) -> None:
     """SIGTERM is handled like Ctrl-C: unfinished runs removed, finished ones kept."""
@@ -70,7 +77,7 @@ def main() -> None:
         while _early_ci:
             _early_ci.pop().close()
     if rc == 130:  # Ctrl-C (typer may return it as an exit code) or SIGTERM
-        err.print(f"{'terminated' if _signal else 'interrupted'} (unfinished runs were removed; finished ones are "
-                  f"kept)", markup=False)
+        what = "terminated" if _signal else "interrupted"
+        err.print(what + _INTERRUPTED.get(sys.argv[1] if len(sys.argv) > 1 else "", ""), markup=False)
         sys.exit(128 + _signal[0] if _signal else 130)
     sys.exit(rc if isinstance(rc, int) else 0)
