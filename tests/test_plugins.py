@@ -253,8 +253,15 @@ def test_broken_plugins_are_named_in_one_line_each_and_the_builtins_keep_working
     names = [e["env"] for e in json.loads(listed.stdout)]
     assert names == [*BUILTIN, "badpreset", "inert", "leaky"]
     warnings = one_line_warnings(listed.stderr)
-    assert len(warnings) == 4, warnings
+    assert len(warnings) == 5, warnings
     origin = "from broken-plugins 0.3.0"
+    # listed, as training would refuse it: its preset named in the listing, the JSON and a warning
+    (line,) = [w for w in warnings if "'badpreset'" in w]
+    assert "has an invalid preset: gamma" in line and origin in line
+    plugins = {e["env"]: e["plugin"] for e in json.loads(listed.stdout) if "plugin" in e}
+    assert "gamma" in plugins["badpreset"]["preset_error"] and plugins["inert"]["preset_error"] is None
+    table = run_cli("envs", env=broken, check=True).stdout  # (a title wraps at the table's width)
+    assert table.count("INVALID PRESET") == 1 and table.index("badpreset:") < table.index("INVALID PRESET")
     expected = {
         "ghost": "cannot be imported: ModuleNotFoundError: No module named 'multipolar_no_such_module'",
         "malformed": "is not a valid env family: parameter length: low 2.0 exceeds high 1.0",

@@ -35,6 +35,14 @@ def envs_cmd(ctx: typer.Context,
     from multipolar_cli.envs import FAMILIES
 
     families = FAMILIES.usable()
+    # a plugin's preset is checked here too (the built-ins' are tested), as `envs check` and training
+    # would refuse it; only with plugins does listing import torch for it
+    preset_errors = {}
+    if any(not FAMILIES.registration(f.name).builtin for f in families):
+        from multipolar_cli.envs.check import _preset_error
+
+        preset_errors = {f.name: e for f in families if not FAMILIES.registration(f.name).builtin
+                         and (e := _preset_error(f)) is not None}
     if as_json:
         data = []
         for f in families:
@@ -44,7 +52,7 @@ def envs_cmd(ctx: typer.Context,
                      "physics": {"correct": "the default", **{v.name: v.doc for v in f.physics_variants}}}
             reg = FAMILIES.registration(f.name)
             if not reg.builtin:
-                entry["plugin"] = {"ref": reg.ref, "from": reg.origin}
+                entry["plugin"] = {"ref": reg.ref, "from": reg.origin, "preset_error": preset_errors.get(f.name)}
             data.append(entry)
         print(json.dumps(data, indent=2))
     else:
@@ -54,7 +62,8 @@ def envs_cmd(ctx: typer.Context,
             reg = FAMILIES.registration(f.name)
             where = f"paper {f.paper_table}" if f.paper_table else ""
             if not reg.builtin:
-                where = ", ".join(x for x in (where, f"plugin from {reg.origin}") if x)
+                where = ", ".join(x for x in (where, f"plugin from {reg.origin}",
+                                              "INVALID PRESET" if f.name in preset_errors else "") if x)
             t = Table(title=Text(", ".join(x for x in (f"{f.name}: {f.env_id}", f.algorithm.upper(), where) if x)),
                       title_justify="left")
             t.add_column("parameter", no_wrap=True)
@@ -65,7 +74,7 @@ def envs_cmd(ctx: typer.Context,
             out.print(t)
             for v in f.physics_variants:
                 out.print(Text(f"  --physics {v.name}: {v.doc}"))
-    for problem in FAMILIES.problems():
+    for problem in [*FAMILIES.problems(), *preset_errors.values()]:
         _warn(problem)
 
 
