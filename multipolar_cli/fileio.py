@@ -175,6 +175,24 @@ def leftovers(root: Path, failed_too: bool = True) -> list[Path]:
     return sorted(found)
 
 
+def failed_attempts(runs: Path, name: str, keep: Path | None = None) -> list[Path]:
+    """The failed attempts at run `name` kept in `runs` (`<name>.partial-*`, status "failed"), but `keep`.
+
+    Once a later attempt has finished, or failed in turn, they are of no more use: their status is
+    written last, so no process writes into them any more."""
+    found = []
+    try:
+        entries = os.listdir(runs)
+    except OSError:
+        return found
+    for d in entries:
+        p = runs / d
+        if (d.startswith(f"{name}.partial-") and re.fullmatch(r"\.partial-[0-9a-f]{8}", d[len(name):])
+                and p != keep and _status(p) == "failed"):
+            found.append(p)
+    return sorted(found)
+
+
 def _older_than(p: Path, now: float, seconds: float) -> bool:
     try:
         return now - p.stat().st_mtime > seconds

@@ -213,6 +213,38 @@ def test_an_interrupted_run_leaves_nothing_behind(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_a_failed_attempt_is_kept_until_a_later_one_fails_or_finishes(tmp_path):
+    import dataclasses
+
+    from multipolar_cli.training import jobs as training
+    from multipolar_cli.training.config import resolve
+    from multipolar_cli.envs import get_family
+    from multipolar_cli.envs.instances import read
+    from multipolar_cli.errors import UserError
+    from multipolar_cli.zoo.store import Zoo, shipped_zoo
+
+    family = get_family("cartpole")
+    target = read(shipped_zoo() / "instances" / "cartpole.json").get(8)
+    cfg = resolve(family, {"n_envs": 2, "n_steps": 32, "batch_size": 64}, 64)
+    job = training.make_transfer_job(family, target, "mlp", 1, cfg, [], Zoo(), tmp_path)
+    failing = dataclasses.replace(job, config={**job.config, "gamma": 1.5})  # refused when the run starts
+    other = dataclasses.replace(failing, name=job.name + "-other")
+
+    def attempts(name):
+        return sorted(p.name for p in tmp_path.glob(f"{name}.partial-*"))
+
+    seen = []
+    for j in (failing, other, failing):
+        with pytest.raises(UserError):
+            training.run_transfer(j, lambda steps, mean_return: None)
+        seen.append(attempts(j.name))
+    assert len(seen[0]) == len(seen[2]) == 1 and seen[0] != seen[2]  # the newest failure, not every one
+    assert len(attempts(other.name)) == 1  # another run's failure stays
+    training.run_transfer(job, lambda steps, mean_return: None)
+    assert (tmp_path / job.name / "status.json").is_file() and attempts(job.name) == []
+    assert len(attempts(other.name)) == 1
+
+
 def _sac_pendulum(bank):
     from stable_baselines3 import SAC
 

@@ -158,10 +158,14 @@ def test_failing_runs_are_reported_while_the_others_finish(tiny_zoo, cluster, tm
     assert not any((runs / j.name).exists() for j in (bad_config, bad_source, crashing))
     failed = list(runs.glob(f"{bad_config.name}.partial-*"))
     assert len(failed) == 1 and json.loads((failed[0] / "status.json").read_text())["status"] == "failed"
-    # a rerun keeps the finished run and trains the failed one again
-    again = ray_backend.run_jobs([good, crashing], console=Console(file=log, width=200))
+    # a rerun keeps the finished run and trains the failed ones again: the newest failure replaces the
+    # one before, a success every one
+    again = ray_backend.run_jobs([good, crashing, bad_config], console=Console(file=log, width=200))
     assert again[0].ok and again[0].result["skipped"]
     assert again[1].ok and not again[1].result["skipped"] and (runs / crashing.name / "policy.safetensors").is_file()
+    assert not again[2].ok and [p.name for p in runs.glob(f"{bad_config.name}.partial-*")] != [failed[0].name]
+    assert len(list(runs.glob(f"{bad_config.name}.partial-*"))) == 1
+    assert not list(runs.glob(f"{crashing.name}.partial-*"))
 
 
 def test_a_killed_worker_is_retried_and_every_run_lands_once(tiny_zoo, cluster, tmp_path):

@@ -37,7 +37,8 @@ from multipolar_cli.training.callbacks import (Diverged, EpisodeLog, FiniteWeigh
 from multipolar_cli.training.config import ACTIVATIONS, TrainConfig, resolve
 from multipolar_cli.envs import DEFAULT_PHYSICS, EnvFamily, get_family
 from multipolar_cli.errors import UserError
-from multipolar_cli.fileio import OWNER_FILE, atomic_write, atomic_write_json, atomic_write_text, make_owned_dir
+from multipolar_cli.fileio import (OWNER_FILE, atomic_write, atomic_write_json, atomic_write_text, failed_attempts,
+                                  make_owned_dir, remove)
 from multipolar_cli.training.heads import theta_agg
 from multipolar_cli.envs.instances import Instance, same_dynamics
 from multipolar_cli.training.policies import MultipolarPolicy, MultipolarSACPolicy
@@ -448,6 +449,9 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
     except KeyboardInterrupt:  # the user stopped it: nothing to inspect, nothing left behind
         shutil.rmtree(work, ignore_errors=True)
         raise
+    except BaseException:
+        remove(failed_attempts(Path(job.runs), job.name, keep=work))  # the newest failure is the one to read
+        raise
     kept = not install_run(work, final_dir, job.overwrite)
     return {"name": job.name, "path": str(final_dir), "final_return": status["final_return"], "skipped": kept}
 
@@ -558,6 +562,7 @@ def install_run(work: Path, final_dir: Path, overwrite: bool = False) -> bool:
             shutil.rmtree(old, ignore_errors=True)
     # the marker of an unfinished folder; left behind by a kill just here it is harmless
     (final_dir / OWNER_FILE).unlink(missing_ok=True)
+    remove(failed_attempts(final_dir.parent, final_dir.name))  # the run is done: its failures are history
     return True
 
 

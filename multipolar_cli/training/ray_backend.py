@@ -173,7 +173,7 @@ def _resolve_payloads(ray: Any, jobs: Sequence[Any], todo: list[int]) -> tuple[d
 def _install(job: Any, result: dict[str, Any]) -> Outcome:
     """Write a task's files into a `.partial-*` folder on this machine (status.json last) and, if the run
     is done, rename it into place; a failed run's folder stays partial, for inspection (`clean`)."""
-    from multipolar_cli.fileio import atomic_write
+    from multipolar_cli.fileio import atomic_write, failed_attempts, remove
     from multipolar_cli.training.jobs import install_run, new_partial
 
     files = result.get("files", {})
@@ -186,6 +186,8 @@ def _install(job: Any, result: dict[str, Any]) -> Outcome:
                 continue
             atomic_write(work / name, lambda p, data=files[name]: p.write_bytes(data))
     if not result["ok"]:
+        if work is not None:  # the newest failure is the one to read
+            remove(failed_attempts(runs, job.name, keep=work))
         return Outcome(job.label, False, error=result["error"])
     kept = not install_run(work, runs / job.name, job.overwrite)
     return Outcome(job.label, True, {"name": job.name, "path": str(runs / job.name),
