@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -165,6 +166,41 @@ def _flaky(obs):
 
 
 FLAKY = Controller("flaky", family="cartpole", observation_shape=(4,), action_space=spaces.Discrete(2), act=_flaky)
+
+
+_SLOW_CALLS = []
+
+
+def _slow_at_first(obs):
+    """Takes SLOW_SLEEP seconds on its first call (the preflight's), as a hanging controller would."""
+    if not _SLOW_CALLS:
+        time.sleep(float(os.environ.get("SLOW_SLEEP", "0")))
+    _SLOW_CALLS.append(len(obs))
+    return right_if_falling_right(obs)
+
+
+SLOW = Controller("slow", family="cartpole", observation_shape=(4,), action_space=spaces.Discrete(2),
+                  act=_slow_at_first)
+if os.environ.get("SLOW_AFTER"):  # the CLI's process imports this module for SLOW: a shorter wait
+    import multipolar_cli.zoo.controllers as _controllers
+
+    _controllers.SLOW_SECONDS = float(os.environ["SLOW_AFTER"])
+
+
+def test_a_controller_that_does_not_return_is_named_while_it_is_waited_for(tiny_zoo, tmp_path):
+    proc = run_cli("transfer", "--instances", str(tiny_zoo["cartpole"]), "--target", "5", "--sources",
+                   "py:tests.test_refs:SLOW", "--timesteps", "128", "--set", "n_envs=2", "--set", "n_steps=64",
+                   "--set", "batch_size=64", "--zoo", str(tiny_zoo["zoo"]), "--runs", str(tmp_path / "runs"),
+                   env={"SLOW_AFTER": "0.2", "SLOW_SLEEP": "1.5"})
+    assert proc.returncode == 0, proc.stderr
+    warned = [l for l in proc.stderr.splitlines() if "has not returned" in l]
+    assert warned == ["warning: controller slow has not returned after 0.2 s on 8 observation(s) of the target "
+                      "env; still waiting (Ctrl-C stops)"], proc.stderr
+    proc = run_cli("transfer", "--instances", str(tiny_zoo["cartpole"]), "--target", "4", "--sources",
+                   "py:tests.test_refs:SLOW", "--timesteps", "128", "--set", "n_envs=2", "--set", "n_steps=64",
+                   "--set", "batch_size=64", "--zoo", str(tiny_zoo["zoo"]), "--runs", str(tmp_path / "runs"),
+                   env={"SLOW_AFTER": "0.5", "SLOW_SLEEP": "0"})
+    assert proc.returncode == 0 and "has not returned" not in proc.stderr, proc.stderr  # in time: no word
 
 
 def test_a_failing_controller_is_one_line_before_training_and_in_evaluate(tiny_zoo, tmp_path):

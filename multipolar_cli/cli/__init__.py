@@ -5,6 +5,7 @@ One module per stage registers its commands on the shared typer app (`common.app
 
 from __future__ import annotations
 
+import logging
 import os
 import signal
 import sys
@@ -20,7 +21,7 @@ except ImportError:  # pragma: no cover
 
 # in pipeline order: `multipolar --help` lists the commands as they are imported
 from multipolar_cli.cli import envs_cmd, zoo_cmd, train_cmd, report_cmd, deploy_cmd, maint_cmd  # noqa: F401, I001
-from multipolar_cli.cli.common import _early_ci, app, err
+from multipolar_cli.cli.common import _early_ci, _warn, app, err
 
 
 _signal: list[int] = []  # the terminating signal received, if any
@@ -39,10 +40,20 @@ def _on_sigterm(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
 
 
+class _LogWarnings(logging.Handler):
+    """The package's log (warnings and above) as the CLI's one-line warnings."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        _warn(record.getMessage())
+
+
 def main() -> None:
     from multipolar_cli.errors import UserError
 
     signal.signal(signal.SIGTERM, _on_sigterm)
+    package_log = logging.getLogger("multipolar_cli")
+    package_log.addHandler(_LogWarnings(logging.WARNING))
+    package_log.propagate = False
 
     if sys.argv[1:2] == ["report"]:
         # report's wall time is mostly its CI process importing scipy.stats: start it before typer

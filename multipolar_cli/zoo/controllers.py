@@ -20,6 +20,8 @@ package version and a hash of its module's source file.
 
 from __future__ import annotations
 
+import logging
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import NoReturn
@@ -30,6 +32,11 @@ from gymnasium import spaces
 from multipolar_cli.errors import UserError
 
 ENTRY_POINTS = "multipolar.sources"
+
+# seconds after which the preflight says which controller it still waits for (a hang shows nothing else)
+SLOW_SECONDS = 10.0
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -135,16 +142,30 @@ def preflight(controller: Controller, obs: np.ndarray) -> None:
     per step for all envs, and again for the last states of episodes)."""
     obs = np.array(obs, dtype=np.float64 if obs.dtype.kind != "f" else obs.dtype)
     obs.flags.writeable = False
-    batch = controller.actions(obs)
-    if not np.array_equal(batch, controller.actions(obs), equal_nan=True):
+    batch = _watched(controller, obs)
+    if not np.array_equal(batch, _watched(controller, obs), equal_nan=True):
         raise ControllerError(f"controller {controller.name} is not deterministic: two calls on the same "
                               f"{len(obs)} observations gave different actions (a source must be a function of "
                               f"the observation, without randomness or state)")
     for i in range(len(obs)):
-        if not same_actions(controller, controller.actions(obs[i:i + 1])[0], batch[i]):
+        if not same_actions(controller, _watched(controller, obs[i:i + 1])[0], batch[i]):
             raise ControllerError(f"controller {controller.name} acts on observation {i} alone differently than "
                                   f"within a batch of {len(obs)}: act must map each row of its (N, "
                                   f"{controller.obs_dim}) input on its own")
+
+
+def _watched(controller: Controller, obs: np.ndarray) -> np.ndarray:
+    """`controller.actions(obs)`; a warning on this module's log names the controller if the call is
+    still running after SLOW_SECONDS."""
+    timer = threading.Timer(SLOW_SECONDS, log.warning, (
+        "controller %s has not returned after %g s on %d observation(s) of the target env; still waiting "
+        "(Ctrl-C stops)", controller.name, SLOW_SECONDS, len(obs)))
+    timer.daemon = True
+    timer.start()
+    try:
+        return controller.actions(obs)
+    finally:
+        timer.cancel()
 
 
 def same_actions(controller: Controller, a: np.ndarray, b: np.ndarray) -> bool:
