@@ -228,6 +228,19 @@ def test_a_failing_controller_is_one_line_before_training_and_in_evaluate(tiny_z
         in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
 
 
+def test_a_controller_is_evaluated_on_the_stock_env_unless_given_a_target(tiny_zoo):
+    from multipolar_cli.deploy.evaluate import compare
+
+    proc = run_cli("zoo", "evaluate", "py:tests.test_refs:FALLING", "--episodes", "2", "--json", check=True)
+    (row,) = json.loads(proc.stdout)
+    assert row["evaluated_on"] == "stock env"
+    family = get_family("cartpole")
+    assert row["source_mean"] == compare(family, family.default_params(), FALLING, 2, 0)["source"]["mean"]
+    proc = run_cli("zoo", "evaluate", "py:tests.test_refs:FALLING", "--episodes", "2", "--json", "--instances",
+                   str(tiny_zoo["cartpole"]), "--target", "5", check=True)
+    assert json.loads(proc.stdout)[0]["evaluated_on"] == "instance 5"
+
+
 def test_py_reference_records_its_code_identity():
     s, = resolve("py:tests.test_refs:FALLING")
     assert s.kind == "py" and s.id == "falling" and s.meta.instance is None

@@ -103,10 +103,12 @@ def zoo_evaluate(
 ) -> None:
     """Deterministic returns of sources in their own instance (or a target's), beside a random policy.
 
+    A Python controller, which has no instance of its own, is evaluated on the stock env.
+
     Example: multipolar zoo evaluate cartpole-i0-s1,cartpole-i1-s1 --episodes 10
     """
     from multipolar_cli.deploy.evaluate import compare
-    from multipolar_cli.envs import get_family, instances
+    from multipolar_cli.envs import DEFAULT_PHYSICS, get_family, instances
     from multipolar_cli.envs.check import check_instance
     from multipolar_cli.errors import UserError
     from multipolar_cli.zoo.refs import resolve_all
@@ -121,25 +123,32 @@ def zoo_evaluate(
     entries = resolve_all(parse_names(entry_ids, "sources"), Zoo(zoo),
                           get_family(inst_set.family) if inst_set is not None else None)
     for e in entries:
-        if inst is None and e.meta.instance is None:
-            raise UserError(f"source {e.meta.id} has no instance of its own: evaluate it with --instances FILE --target N")
-    for e in entries:
         if inst_set is not None and inst_set.family != e.meta.family:
             raise UserError(f"source {e.meta.id} is from env {e.meta.family}, the instances are {inst_set.family}")
-    where = [(e, inst.params if inst is not None else e.meta.instance.params,
-              inst.physics if inst is not None else e.meta.instance.physics) for e in entries]
-    for e, params, physics in where:  # every source checked against its env before any episode runs
+    where = []  # (entry, params, physics, where it is evaluated)
+    for e in entries:
+        if inst is not None:
+            where.append((e, inst.params, inst.physics, f"instance {inst.id}"))
+        elif e.meta.instance is not None:
+            where.append((e, e.meta.instance.params, e.meta.instance.physics, "own instance"))
+        else:  # a controller belongs to no instance: the stock env, where the family has one
+            stock = get_family(e.meta.family).default_params()
+            if stock is None:
+                raise UserError(f"source {e.meta.id} has no instance of its own, and {e.meta.family} no stock one: "
+                                f"evaluate it with --instances FILE --target N")
+            where.append((e, stock, DEFAULT_PHYSICS, "stock env"))
+    for e, params, physics, on in where:  # every source checked against its env before any episode runs
         family = get_family(e.meta.family)
         check_instance(family, params, physics, f"instance {inst.id} of {instances_file}" if inst is not None
-                       else f"the own instance of source {e.meta.id}")
+                       else f"the own instance of source {e.meta.id}" if on == "own instance" else
+                       f"the stock {family.name} env")
         check_fits(family, params, [e], physics)
     rows = []
-    for e, params, physics in where:
+    for e, params, physics, on in where:
         family = get_family(e.meta.family)
         res = compare(family, params, e.actor, episodes, seed, physics)
-        rows.append({"id": e.meta.id, "env": family.name, "evaluated_on": "own instance" if inst is None
-                     else f"instance {inst.id}", **{f"{k}_{m}": v[m] for k, v in res.items() for m in ("mean", "std")},
-                     "episodes": episodes})
+        rows.append({"id": e.meta.id, "env": family.name, "evaluated_on": on,
+                     **{f"{k}_{m}": v[m] for k, v in res.items() for m in ("mean", "std")}, "episodes": episodes})
     if as_json:
         print(json.dumps(rows, indent=2))
         return
