@@ -160,6 +160,7 @@ def test_foreach_adam_trains_bitwise_like_sb3_default(rng, monkeypatch, family_n
     ("cartpole", {"n_envs": 2, "n_steps": 32, "batch_size": 16}),  # PPO
     ("lunarlander", {"learning_starts": 32, "batch_size": 32}),  # SAC
     ("lunarlander", {"learning_starts": 32, "batch_size": 32, "normalize_obs": True}),  # SAC under VecNormalize
+    ("lunarlander", {"learning_starts": 32, "batch_size": 32, "n_envs": 2, "buffer_size": 64}),  # wrapping around
 ])
 def test_sources_buffers_train_bitwise_like_sb3s(rng, monkeypatch, family_name, overrides):
     # the buffers that skip a copy per minibatch are a speed-up only: same seed, same weights

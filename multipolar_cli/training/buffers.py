@@ -8,9 +8,14 @@ sampling time (benchmarks/throughput.py). Transfer runs use these; plain `mlp` r
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import torch as th
+from gymnasium import spaces
 from stable_baselines3.common.buffers import DictReplayBuffer, DictRolloutBuffer
+from stable_baselines3.common.type_aliases import DictReplayBufferSamples
+from stable_baselines3.common.vec_env import VecNormalize
 
 
 class _SharedToTorch:
@@ -26,4 +31,61 @@ class SourcesRolloutBuffer(_SharedToTorch, DictRolloutBuffer):
 
 
 class SourcesReplayBuffer(_SharedToTorch, DictReplayBuffer):
-    """SAC's DictReplayBuffer, its sampled tensors sharing the gathered arrays."""
+    """SAC's DictReplayBuffer with a transition's s_t and A_t side by side in one row, its sampled
+    tensors sharing the gathered arrays.
+
+    A sample draws random rows of a large buffer: each gathered row is a cache miss, and SB3 gathers
+    one array per key. Here one gather per observation (s_t, then s_t+1) brings both keys, which are
+    then split into the same dicts of the same values, drawn with the same random numbers as SB3's.
+    """
+
+    def __init__(self, buffer_size: int, observation_space: spaces.Dict, action_space: spaces.Space,
+                 device: th.device | str = "auto", n_envs: int = 1, optimize_memory_usage: bool = False,
+                 handle_timeout_termination: bool = True):
+        super().__init__(buffer_size, observation_space, action_space, device, n_envs, optimize_memory_usage,
+                         handle_timeout_termination)
+        # SB3's arrays per key go (np.zeros never written: never memory), each key keeps a column range
+        self.observations = self.next_observations = None  # type: ignore[assignment]
+        self._keys, start = [], 0
+        for key, space in observation_space.spaces.items():
+            width = int(np.prod(space.shape))
+            self._keys.append((key, slice(start, start + width), tuple(space.shape), np.dtype(space.dtype)))
+            start += width
+        # one dtype holds every key's values exactly (float32 sources beside float32 or float64 states)
+        self._dtype = np.result_type(*(space.dtype for space in observation_space.spaces.values()))
+        self.joint_observations = np.zeros((self.buffer_size, self.n_envs, start), dtype=self._dtype)
+        self.joint_next_observations = np.zeros((self.buffer_size, self.n_envs, start), dtype=self._dtype)
+
+    def add(self, obs: dict[str, np.ndarray], next_obs: dict[str, np.ndarray], action: np.ndarray,
+            reward: np.ndarray, done: np.ndarray, infos: list[dict[str, Any]]) -> None:
+        pos, n = self.pos, self.n_envs
+        for joint, o in ((self.joint_observations, obs), (self.joint_next_observations, next_obs)):
+            np.concatenate([o[key].reshape(n, -1) for key, _, _, _ in self._keys], axis=1, out=joint[pos])
+        # the rest as SB3's DictReplayBuffer.add (assignments copy: nothing is kept by reference)
+        self.actions[pos] = action.reshape((self.n_envs, self.action_dim))
+        self.rewards[pos] = reward
+        self.dones[pos] = done
+        if self.handle_timeout_termination:
+            self.timeouts[pos] = [info.get("TimeLimit.truncated", False) for info in infos]
+        self.pos = pos + 1
+        if self.pos == self.buffer_size:
+            self.full = True
+            self.pos = 0
+
+    def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> DictReplayBufferSamples:
+        env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))  # as SB3, the same draw
+        obs, next_obs = (self._normalize_obs(self._split(joint[batch_inds, env_indices]), env)
+                         for joint in (self.joint_observations, self.joint_next_observations))
+        return DictReplayBufferSamples(
+            observations={key: self.to_torch(v) for key, v in obs.items()},
+            actions=self.to_torch(self.actions[batch_inds, env_indices]),
+            next_observations={key: self.to_torch(v) for key, v in next_obs.items()},
+            dones=self.to_torch(self.dones[batch_inds, env_indices] * (1 - self.timeouts[batch_inds, env_indices]))
+            .reshape(-1, 1),
+            rewards=self.to_torch(self._normalize_reward(self.rewards[batch_inds, env_indices].reshape(-1, 1), env)),
+        )
+
+    def _split(self, rows: np.ndarray) -> dict[str, np.ndarray]:
+        """(B, width) gathered rows -> {key: (B, *shape)}, each a fresh contiguous array of its own dtype."""
+        return {key: np.ascontiguousarray(rows[:, cols].reshape(len(rows), *shape), dtype=dtype)
+                for key, cols, shape, dtype in self._keys}
