@@ -113,7 +113,7 @@ def load_json(data: bytes | str) -> Any:
         raise ValueError("JSON nested too deeply") from None
 
 
-def _small_json(path: Path) -> Any:
+def small_json(path: Path) -> Any:
     """A small regular file's JSON, else None: a FIFO (reading would block for good), a folder or a
     huge file under a name we write is not ours."""
     try:
@@ -126,7 +126,7 @@ def _small_json(path: Path) -> Any:
 
 def owner_gone(folder: Path) -> bool:
     """True when the process that made `folder` (its owner.json) has ended on this machine."""
-    owner = _small_json(folder / OWNER_FILE)
+    owner = small_json(folder / OWNER_FILE)
     if not isinstance(owner, dict):
         return False  # made elsewhere or by an older version: only `multipolar clean` decides
     if owner.get("host") != socket.gethostname():
@@ -215,7 +215,7 @@ def make_owned_dir(path: Path) -> Path:
 
 
 def _status(folder: Path) -> str | None:
-    status = _small_json(folder / "status.json")
+    status = small_json(folder / "status.json")
     return status.get("status") if isinstance(status, dict) else None
 
 

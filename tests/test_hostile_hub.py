@@ -141,3 +141,25 @@ def test_a_failing_file_request_says_the_hub_answered(tmp_path, hub, entry_bytes
     hub.hostile["evil/fail"] = {"file_status": {ENTRY: 500}}
     line = pull_fails(tmp_path, "evil/fail", "answered with an error")
     assert "cannot reach" not in line
+
+
+@pytest.mark.parametrize("revision", ["../../../victim.txt", "/tmp/victim.txt", "main/../../x", "a//b"])
+def test_a_revision_that_is_a_path_is_refused_before_any_request(tmp_path, hub, entry_bytes, revision):
+    # huggingface_hub files a revision's commit under refs/<revision>: a path there writes outside its cache
+    make_repo(hub, "evil/zoo", {ENTRY: entry_bytes})
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    for args in (["zoo", "evaluate", f"hf:evil/zoo/cartpole-i0-s1@{revision}", "--episodes", "1"],
+                 ["zoo", "pull", f"evil/zoo@{revision}", "--zoo", str(tmp_path / "zoo")]):
+        proc = run_cli(*args, cwd=tmp_path)
+        assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+        assert "is not a revision" in proc.stderr, proc.stderr
+    assert victim.read_text() == "precious" and not hub.requests()
+    from multipolar_cli.errors import UserError
+    from multipolar_cli.zoo import hub as hub_module
+
+    for call in (lambda: hub_module.list_files("evil/zoo", revision),
+                 lambda: hub_module.snapshot("evil/zoo", revision, [ENTRY])):  # a run folder's pinned reference
+        with pytest.raises(UserError, match="is not a revision"):
+            call()
+    assert not hub.requests()

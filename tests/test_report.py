@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import math
 from pathlib import Path
 
@@ -331,9 +332,24 @@ def _damage(root):
     (d / "status.json").write_text(json.dumps({"status": "done", "timesteps": 900, "episodes": 10}))
     d = run("no-counts", "status.json lacks the episode count or the trained steps")
     (d / "status.json").write_text(json.dumps({"status": "done"}))
+    d = run("steps-past-int64", "status.json lacks the episode count or the trained steps")  # JSON ints have no bound
+    (d / "status.json").write_text('{"status": "done", "timesteps": 1' + "0" * 400 + ', "episodes": 10}')
+    d = run("status-fifo", "status.json is not a regular file")  # reading it would block for good
+    (d / "status.json").unlink()
+    os.mkfifo(d / "status.json")
+    d = run("config-dev-zero", "config.json is not a regular file")  # reading it would never end
+    (d / "config.json").unlink()
+    (d / "config.json").symlink_to("/dev/zero")
+    d = run("status-huge", "status.json has 2,147,483,648 bytes, more than the 1,048,576 a run's may have")
+    with open(d / "status.json", "r+b") as f:  # sparse: no disk, but a read would take 2 GB
+        f.truncate(2**31)
     d = write_run(root, "late.partial-1a2b3c4d", _episodes(), target=5, trained_steps=1000)
     (d / "status.json").write_text(json.dumps({"status": "failed", "error": "boom"}))
     bad["late.partial-1a2b3c4d"] = "unfinished (status failed)"
+    d = write_run(root, "fifo.partial-1a2b3c4e", _episodes(), target=5, trained_steps=1000)
+    (d / "status.json").unlink()
+    os.mkfifo(d / "status.json")
+    bad["fifo.partial-1a2b3c4e"] = "unfinished"
     return bad
 
 
@@ -432,3 +448,12 @@ def test_figure_curves_draws_only_the_targets_asked_for(tmp_path):
     bad = run_cli("figure", "curves", str(tmp_path), "-o", str(tmp_path / "none.png"), "--targets", "12")
     assert bad.returncode == 2 and bad.stderr.strip().startswith("error: --targets: no finished run")
     assert not (tmp_path / "none.png").exists()
+
+
+def test_resamples_are_bounded(tmp_path):
+    from tests.conftest import run_cli
+
+    write_run(tmp_path, "r", _episodes(), trained_steps=1000)
+    proc = run_cli("report", str(tmp_path), "--resamples", str(10**9))
+    assert proc.returncode == 2 and proc.stderr.strip() == \
+        "error: --resamples must be between 100 and 1,000,000, got 1,000,000,000", proc.stderr

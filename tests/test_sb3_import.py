@@ -280,6 +280,37 @@ def test_malformed_and_oversized_zips_are_refused(tmp_path):
     assert not (tmp_path / "zoo").exists()
 
 
+def test_tensors_that_are_not_stored_numbers_and_odd_action_counts_are_refused(tmp_path):
+    _, _, zip_path, _ = train(tmp_path, PPO, "cartpole", 64, n_steps=64, batch_size=64, n_epochs=1)
+    with zipfile.ZipFile(zip_path) as zf:
+        state = torch.load(io.BytesIO(zf.read("policy.pth")), weights_only=True)
+        data = json.loads(zf.read("data"))
+
+    def policy_with(name: str, tensor: torch.Tensor) -> Path:
+        buf = io.BytesIO()
+        torch.save({**state, name: tensor}, buf)
+        return rezip(zip_path, tmp_path / f"{name}.zip", {"policy.pth": buf.getvalue()})
+
+    # 4 stored bytes that load as 10^12 numbers (torch.save keeps a view's strides): refused before any copy
+    bomb = policy_with("expanded", torch.zeros(1).expand(10**6, 10**6))
+    assert bomb.stat().st_size < 1 << 20
+    proc = run_cli("zoo", "import-sb3", str(bomb), "--env", "cartpole", "--default-instance", "--zoo",
+                   str(tmp_path / "zoo"))
+    assert_refused(proc, "parameter expanded holds 1,000,000,000,000 numbers but stores 1 (an expanded view)")
+    with pytest.raises(UserError, match="is a torch.sparse_coo tensor on cpu, not a dense one"):
+        read_sb3_zip(policy_with("sparse", torch.eye(3).to_sparse()))
+    assert read_sb3_zip(policy_with("sliced", torch.arange(20.0)[5:10])).state["sliced"].tolist() == \
+        [5.0, 6.0, 7.0, 8.0, 9.0]  # a view within what is stored is its numbers
+    family = get_family("cartpole")
+    for n, phrase in (("\u00b2", "is not a number of actions"), ("9" * 5000, "is not a number of actions"),
+                      ("3", "chooses among 3 actions, the env has 2")):
+        odd = rezip(zip_path, tmp_path / "odd-n.zip", {"data": json.dumps(
+            {**data, "action_space": {**data["action_space"], "n": n}}).encode()})
+        with pytest.raises(UserError, match=phrase):
+            load_sb3(odd, family, family.default_params())
+    assert not (tmp_path / "zoo").exists()
+
+
 class ImageEnv(gym.Env):
     """Just the spaces of an Atari-like env: enough for SB3 to build (and save) a CnnPolicy."""
 
@@ -394,3 +425,10 @@ def test_a_pickle_cannot_change_the_stand_ins_of_later_loads(tmp_path, module, n
     venv.reset()
     (tmp_path / "real.pkl").write_bytes(pickle.dumps(venv))
     np.testing.assert_array_equal(read_vecnormalize(tmp_path / "real.pkl").mean, venv.obs_rms.mean)
+
+
+def test_a_vecnormalize_number_past_floats_range_is_one_line():
+    from multipolar_cli.zoo.sb3 import _number
+
+    with pytest.raises(UserError, match=r"VecNormalize file v.pkl: clip_obs = inf is not a positive finite number"):
+        _number(10**400, "clip_obs", "v.pkl")

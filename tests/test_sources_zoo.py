@@ -274,6 +274,26 @@ def test_tensors_must_match_the_declared_architecture(tmp_path, rng):
         load_source(path)
 
 
+def test_metadata_is_bounded_before_it_is_parsed_or_trusted(tmp_path, rng):
+    path = _valid_entry(tmp_path, rng)
+    rewrite(path, mutate_meta=lambda m: m["architecture"].update(hidden=[1] * 400_000), keep_hash=False)
+    with pytest.raises(UserError, match="its metadata has 1,2.*characters, more than the 1,048,576"):
+        load_source(path)
+    rewrite(path, mutate_meta=lambda m: m["architecture"].update(hidden=[8] * 5000), keep_hash=False)
+    with pytest.raises(UserError, match="its metadata lists 5001 layers, its file holds 8 tensors"):
+        load_source(path)
+
+
+def test_an_instance_without_its_parameters_is_one_line(tmp_path, rng):
+    path = _valid_entry(tmp_path, rng)
+    rewrite(path, mutate_meta=lambda m: m["instance"].update(params={}), keep_hash=False)
+    from tests.conftest import run_cli
+
+    proc = run_cli("zoo", "evaluate", str(path), "--episodes", "1")
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert "the own instance of source t-src: cartpole parameters must be exactly" in proc.stderr
+
+
 def test_zoo_lookup(tmp_path, rng):
     _valid_entry(tmp_path, rng, "a-1")
     _valid_entry(tmp_path, rng, "b-2")

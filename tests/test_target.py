@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -94,6 +95,17 @@ def test_changed_source_is_refused(tmp_path, rng):
         load_target(path)
     with pytest.raises(UserError, match="no policy.safetensors"):
         load_target(tmp_path)
+    # a tensor in a type NumPy has no form of (bfloat16, float8) is refused by name, before hashing
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    policy = Path(path) / "policy.safetensors"
+    with safe_open(str(policy), framework="pt") as f:
+        meta, tensors = f.metadata(), {k: f.get_tensor(k) for k in f.keys()}
+    name = next(iter(tensors))
+    save_file({**tensors, name: tensors[name].to(th.bfloat16)}, str(policy), metadata=meta)
+    with pytest.raises(UserError, match=f"{name} is a bfloat16 tensor, not float32 or float64"):
+        load_target(path)
 
 
 @pytest.mark.parametrize("env,method", [("cartpole", "multipolar"), ("cartpole", "multipolar-fixed-agg"),

@@ -23,6 +23,7 @@ if TYPE_CHECKING:
     from multipolar_cli.report.runs import Run
 
 FORMATS = ("table", "markdown", "csv", "json", "paper")
+MAX_RESAMPLES = 1_000_000  # 100 x the default; a run's bootstrap costs O(resamples x runs)
 
 figure_app = typer.Typer(help="The paper's figures as PNG (or PDF, SVG).\n\n"
                               "Example: multipolar figure curves runs/cartpole -o curves.png", no_args_is_help=True)
@@ -116,8 +117,8 @@ def report(
         raise UserError("--paired compares mean differences: use it without --stats and --poi")
     if targets is not None:
         parse_ints(targets, "--targets")  # refused before the CI worker starts
-    if resamples < 100:
-        raise UserError("--resamples must be at least 100")
+    if not 100 <= resamples <= MAX_RESAMPLES:  # each resample holds an index per run: bounded memory and time
+        raise UserError(f"--resamples must be between 100 and {MAX_RESAMPLES:,}, got {resamples:,}")
     if not 0 < confidence < 1:
         raise UserError("--confidence must be between 0 and 1")
     if plot is not None:

@@ -183,6 +183,11 @@ def load_target(run_dir: str | Path, zoo: str | Path | None = None, trust_code: 
         raise UserError(f"{path} is a target policy of format {meta.get('format_version')!r:.40} (multipolar 0.1), "
                         f"whose content is not hashed: `multipolar upgrade` re-hashes runs you trust")
     _check_meta(meta, path, zoo)  # before hashing: json.dumps recurses on nesting too
+    # what save_target_policy writes (weights float32, statistics float64); bfloat16 or float8 has no NumPy form
+    odd = next((k for k, t in tensors.items() if t.dtype not in (th.float32, th.float64)), None)
+    if odd is not None:
+        raise UserError(f"{path}: {odd} is a {str(tensors[odd].dtype).removeprefix('torch.')} tensor, not float32 "
+                        f"or float64")
     if tensors_hash(tensors, meta) != meta.get("content_hash"):
         raise UserError(f"{path}: content hash mismatch, the file was changed or is corrupt")
     bad = [k for k, t in tensors.items() if not bool(th.isfinite(t).all())]

@@ -348,6 +348,10 @@ def check_instance(family: EnvFamily, params: Mapping[str, float], physics: str,
     """Refuse an instance where the simulation fails (`simulation_fault`): outside the family's own ranges
     (a file written or edited by other means than `sample-envs`, which probes what it writes), and any
     instance of a plugin's family. A built-in family inside its ranges is not probed."""
+    try:
+        family.check_params(params)  # (a zoo file's own instance is data too: its parameters may be any)
+    except UserError as e:
+        raise UserError(f"{label}: {e}") from None
     outside = {p.name: params[p.name] for p in family.params if not p.low <= params[p.name] <= p.high}
     if not outside and not is_plugin(family):
         return

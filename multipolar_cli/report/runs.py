@@ -13,6 +13,7 @@ import csv
 import io
 import math
 import os
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -21,7 +22,7 @@ import numpy as np
 from safetensors import SafetensorError, safe_open
 
 from multipolar_cli.errors import UserError, described
-from multipolar_cli.fileio import load_json
+from multipolar_cli.fileio import load_json, small_json
 
 # = multipolar_cli.envs.DEFAULT_PHYSICS, not imported from there: that would import gymnasium
 DEFAULT_PHYSICS = "correct"
@@ -179,12 +180,27 @@ def load_runs(root: str | Path, skipped: list[Skipped] | None = None,
 
 def _unfinished(path: str) -> Skipped:
     """A `<name>.partial-*` folder: a run still training, or one that failed (its status says which)."""
-    try:
-        with open(os.path.join(path, "status.json"), "rb") as f:
-            status = load_json(f.read()).get("status")
-    except (OSError, ValueError, AttributeError):
-        status = None
+    status = small_json(Path(path) / "status.json")
+    status = status.get("status") if isinstance(status, dict) else None
     return Skipped(path, f"unfinished (status {status})" if isinstance(status, str) else "unfinished")
+
+
+# what a run file may be: a regular file (a FIFO would block the read for good, /dev/zero never end) of at
+# most this many bytes (a 100M-episode run's episodes.csv has ~2.5 GB; its JSON files a few KB)
+MAX_RUN_FILE_BYTES = {"status.json": 1 << 20, "config.json": 16 << 20, "episodes.safetensors": 1 << 31,
+                      "episodes.csv": 1 << 32}
+
+
+def _check_files(run_dir: str, files: frozenset[str] | set[str]) -> None:
+    for name in files:
+        try:
+            st = os.stat(os.path.join(run_dir, name))
+        except OSError as e:
+            raise _Skip(f"{name} cannot be read", e.strerror or str(e)) from None
+        if not stat.S_ISREG(st.st_mode):
+            raise _Skip(f"{name} is not a regular file")
+        if st.st_size > MAX_RUN_FILE_BYTES[name]:
+            raise _Skip(f"{name} has {st.st_size:,} bytes, more than the {MAX_RUN_FILE_BYTES[name]:,} a run's may have")
 
 
 def _read_run(run_dir: str, files: frozenset[str] | set[str] | None = None) -> Run:
@@ -192,6 +208,7 @@ def _read_run(run_dir: str, files: frozenset[str] | set[str] | None = None) -> R
     files = RUN_FILES.intersection(os.listdir(run_dir)) if files is None else files
     if "status.json" not in files:
         raise _Skip("no status.json")
+    _check_files(run_dir, files)
     try:
         status = load_json(_read_small(f"{run_dir}/status.json"))
     except ValueError as e:
@@ -257,7 +274,8 @@ def _check_copy(path: str, expected_bytes: int | None, n_episodes: int) -> None:
 
 
 def _is_int(x: Any) -> bool:
-    return isinstance(x, int) and not isinstance(x, bool) and x >= 0
+    """A count: a non-negative int within int64 (JSON's ints have no bound; NumPy's arithmetic has)."""
+    return isinstance(x, int) and not isinstance(x, bool) and 0 <= x < 2**63
 
 
 def _check_count(file: str, found: int, expected: int) -> None:

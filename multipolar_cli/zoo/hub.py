@@ -52,9 +52,21 @@ def parse_repo(text: str) -> tuple[str, str | None]:
     except HFValidationError:
         raise UserError(f"{text!r} is not a Hub repo id: names take letters, digits, '-', '_' and '.', "
                         f"at most 96 characters ({expected})") from None
-    if at and (not REVISION_RE.match(revision) or ".." in revision or revision.endswith(("/", ".lock"))):
+    if at and not is_revision(revision):
         raise UserError(f"{text!r}: {revision!r} is not a revision (a branch, tag or commit sha)")
     return repo_id, (revision if at else None)
+
+
+def is_revision(revision: str) -> bool:
+    """A branch, tag or commit sha as git allows them. huggingface_hub files a revision's commit under
+    `refs/<revision>` in its cache: `..` or a leading `/` would write outside it."""
+    return bool(REVISION_RE.match(revision)) and ".." not in revision and not revision.endswith(("/", ".lock")) \
+        and "//" not in revision
+
+
+def _check_revision(repo_id: str, revision: str | None) -> None:
+    if revision is not None and not (isinstance(revision, str) and is_revision(revision)):
+        raise UserError(f"hub: {repo_id}: {str(revision)[:100]!r} is not a revision (a branch, tag or commit sha)")
 
 
 def matching_files(folder: Path, patterns: Sequence[str]) -> list[Path]:
@@ -76,6 +88,7 @@ def list_files(repo_id: str, revision: str | None) -> tuple[list[str], str]:
     from huggingface_hub import snapshot_download
 
     _check_repo_id(repo_id)
+    _check_revision(repo_id, revision)
     with _hub_errors(repo_id, revision):
         commit = Path(snapshot_download(repo_id, revision=revision, allow_patterns=[])).name
     return sorted(f.path for f in _cached_tree(repo_id, commit)), commit
@@ -90,6 +103,8 @@ def snapshot(repo_id: str, revision: str | None, patterns: Sequence[str]) -> tup
     that commit: it may also hold files other tools fetched into the shared cache, so pick files with
     `matching_files(folder, patterns)`.
     """
+    _check_repo_id(repo_id)
+    _check_revision(repo_id, revision)
     folder, commit, files = _snapshot(repo_id, revision, patterns)
     if not files:
         raise UserError(f"hub: {_where(repo_id, revision, commit)} has no files matching {', '.join(patterns)}")

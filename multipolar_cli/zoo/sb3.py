@@ -140,10 +140,16 @@ def _load_state_dict(raw: bytes, label: str) -> dict[str, np.ndarray]:
             warnings.simplefilter("ignore")
             state = torch.load(io.BytesIO(raw), weights_only=True, map_location="cpu")
     except Exception as e:  # noqa: BLE001 - whatever torch refuses, the user sees why in one line
-        text = " ".join(ln.strip() for ln in str(e).splitlines() if ln.strip())
+        raw = str(e)
+        text = " ".join(ln.strip() for ln in raw.splitlines() if ln.strip())
         # torch's message advises weights_only=False ("arbitrary code execution") and filing an issue;
-        # what the file holds is the part after "WeightsUnpickler error:"
-        why = (text.split("WeightsUnpickler error:", 1)[1] if "WeightsUnpickler error:" in text else text).strip()
+        # what the file holds is the part after "WeightsUnpickler error:", or (a blocked module) the
+        # paragraph between that advice and the pointer to the documentation
+        if "WeightsUnpickler error:" in text:
+            why = text.split("WeightsUnpickler error:", 1)[1].strip()
+        else:
+            paragraphs = [" ".join(p.split()) for p in re.split(r"\n\s*\n", raw) if p.strip()]
+            why = next((p for p in paragraphs if not p.startswith(("Weights only load failed", "Check the "))), text)
         why = re.split(r"(?<=\.) (?=[A-Z])", why)[0] or type(e).__name__  # its first sentence, not the advice after
         raise UserError(f"SB3 model {label}: policy.pth refused by torch's weights-only loader ({why[:160]})") from None
     if not isinstance(state, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor)
@@ -153,8 +159,16 @@ def _load_state_dict(raw: bytes, label: str) -> dict[str, np.ndarray]:
         raise UserError(f"SB3 model {label}: policy.pth has {len(state)} tensors, more than an MLP policy's")
     out = {}
     for k, v in state.items():
+        if v.layout != torch.strided or v.device.type != "cpu":  # sparse or meta: no plain array of numbers
+            raise UserError(f"SB3 model {label}: parameter {k} is a {v.layout} tensor on {v.device.type}, not a "
+                            "dense one")
         if not v.is_floating_point():
             raise UserError(f"SB3 model {label}: parameter {k} is a {v.dtype} tensor, not floating point")
+        # a view keeps its strides through torch.save: 4 stored bytes can expand to 10^12 numbers
+        stored = v.untyped_storage().nbytes() // v.element_size()
+        if v.numel() > max(stored, 1):
+            raise UserError(f"SB3 model {label}: parameter {k} holds {v.numel():,} numbers but stores {stored:,} "
+                            "(an expanded view)")
         out[k] = v.detach().to(torch.float32).numpy().copy()
     return out
 
@@ -387,7 +401,10 @@ class VecNormStats:
 def _number(value: Any, what: str, label: str) -> float:
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise UserError(f"VecNormalize file {label}: {what} is not a number")
-    value = float(value)
+    try:
+        value = float(value)
+    except OverflowError:  # an int past float's range
+        value = math.inf
     if not math.isfinite(value) or value <= 0:
         raise UserError(f"VecNormalize file {label}: {what} = {value} is not a positive finite number")
     return value
@@ -675,7 +692,9 @@ def _check_spaces(model: SB3Zip, obs_spec: Any, act_spec: Any) -> None:
         raise UserError(f"{label}: acts in a {act_type} space, the env's actions are {env_kind}")
     if act_spec.kind == "discrete":
         n = str(act.get("n", ""))
-        if n.isdigit() and int(n) != act_spec.n:
+        if n and not re.fullmatch(r"[0-9]{1,18}", n):  # (str.isdigit takes '²'; int() refuses 5,000 digits)
+            raise UserError(f"{label}: its action_space's n, {n[:40]!r}, is not a number of actions")
+        if n and int(n) != act_spec.n:
             raise UserError(f"{label}: chooses among {n} actions, the env has {act_spec.n}")
         return
     low, high = _parse_array(act.get("low")), _parse_array(act.get("high"))

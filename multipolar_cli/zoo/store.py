@@ -36,6 +36,9 @@ from multipolar_cli.validation import one_line
 FORMAT = "multipolar.source"
 FORMAT_VERSION = 2  # 2: the content hash covers every metadata field (1 covered only the actions' fields)
 META_KEY = "multipolar"
+# a zoo file's metadata is a few KB: bounded before it is parsed, so no field of it (the layer sizes, the
+# spaces) can cost memory or time out of proportion to the file's weights
+MAX_META_BYTES = 1 << 20
 ID_PATTERN = r"^[a-z0-9][a-z0-9_.-]{0,127}$"
 STRICT = ConfigDict(extra="forbid", allow_inf_nan=False)  # a NaN or inf in a zoo header is refused
 
@@ -204,6 +207,9 @@ def _read(path: Path) -> tuple[SourceMeta, dict[str, np.ndarray] | None]:
             header = f.metadata() or {}
             if META_KEY not in header:
                 raise UserError(f"zoo entry {name}: no multipolar metadata in {path}")
+            if len(header[META_KEY]) > MAX_META_BYTES:
+                raise UserError(f"zoo entry {name}: its metadata has {len(header[META_KEY]):,} characters, more than "
+                                f"the {MAX_META_BYTES:,} a zoo file's may have")
             try:
                 version = json.loads(header[META_KEY]).get("format_version")
             except (ValueError, AttributeError):
@@ -235,6 +241,8 @@ def load_source(path: str | Path, expected_id: str | None = None) -> ZooEntry:
         raise UserError(f"zoo entry {path.stem}: file name does not match its id {meta.id!r}")
     arch = meta.architecture
     n_layers = len(arch.hidden) + 1
+    if 2 * n_layers > len(tensors) + 2:  # (each layer is two tensors; the statistics two more)
+        raise UserError(f"zoo entry {meta.id}: its metadata lists {n_layers} layers, its file holds {len(tensors)} tensors")
     expected = {f"layers.{l}.{p}" for l in range(n_layers) for p in ("weight", "bias")}
     if meta.obs_norm.enabled:
         expected |= {"obs_norm.mean", "obs_norm.var"}
