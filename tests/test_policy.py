@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch as th
@@ -244,6 +246,30 @@ def test_a_failed_attempt_is_kept_until_a_later_one_fails_or_finishes(tmp_path):
     training.run_transfer(job, lambda steps, mean_return: None)
     assert (tmp_path / job.name / "status.json").is_file() and attempts(job.name) == []
     assert len(attempts(other.name)) == 1
+
+
+def test_a_damaged_finished_run_is_trained_again_not_kept(tmp_path):
+    from multipolar_cli.training import jobs as training
+    from multipolar_cli.training.config import resolve
+    from multipolar_cli.envs import get_family
+    from multipolar_cli.envs.instances import read
+    from multipolar_cli.report.runs import load_runs
+    from multipolar_cli.zoo.store import Zoo, shipped_zoo
+
+    family = get_family("cartpole")
+    target = read(shipped_zoo() / "instances" / "cartpole.json").get(8)
+    cfg = resolve(family, {"n_envs": 2, "n_steps": 32, "batch_size": 64}, 64)
+    job = training.make_transfer_job(family, target, "mlp", 1, cfg, [], Zoo(), tmp_path)
+    run = Path(training.run_transfer(job, lambda steps, mean_return: None)["path"])
+    whole = {f: (run / f).read_bytes() for f in ("episodes.csv", "policy.safetensors")}
+    assert training.run_transfer(job, lambda steps, mean_return: None)["skipped"]  # whole: kept
+    for damage in (lambda: (run / "episodes.csv").write_bytes(whole["episodes.csv"][:-5]),  # cut short
+                   lambda: (run / "policy.safetensors").unlink()):
+        damage()
+        assert training.completed_run(run) is None
+        assert not training.run_transfer(job, lambda steps, mean_return: None)["skipped"]
+        assert {f: (run / f).read_bytes() for f in whole} == whole  # the same seed: the same run again
+    assert [r.name for r in load_runs(tmp_path)] == [job.name] and not list(tmp_path.glob("*.partial-*"))
 
 
 def _sac_pendulum(bank):

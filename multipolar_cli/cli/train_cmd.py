@@ -323,7 +323,11 @@ def _print_runs(outcomes, budget: int) -> None:
     for c in (f"mean return, first {budget:,} steps", "last 100 episodes"):
         t.add_column(c, justify="right")
     for r in done:
-        steps, returns = read_episodes(Path(r["path"]) / "episodes.csv")
-        t.add_row(r["name"], _fmt(run_score(steps, returns, budget)), _fmt(r["final_return"]))
+        try:
+            steps, returns = read_episodes(Path(r["path"]) / "episodes.csv")
+            score = run_score(steps, returns, budget)
+        except (OSError, ValueError):  # changed since it was checked: the table is not the place to fail
+            score = None
+        t.add_row(r["name"], _fmt(score), _fmt(r["final_return"]))
     out.print(t)
 

@@ -161,7 +161,7 @@ def load_runs(root: str | Path, skipped: list[Skipped] | None = None,
             runs.append(_read_run(dirpath, files))
         except _Skip as e:
             skips.append(Skipped(dirpath, e.reason, e.detail))
-        except (OSError, ValueError, KeyError, TypeError, IndexError, AttributeError, SafetensorError) as e:
+        except _UNREADABLE as e:
             skips.append(Skipped(dirpath, "unreadable run files", f"{type(e).__name__}: {e}"))
     if skipped is not None:
         skipped.extend(skips)
@@ -176,6 +176,19 @@ def load_runs(root: str | Path, skipped: list[Skipped] | None = None,
         else:
             unique[run.name] = run
     return list(unique.values())
+
+
+# what reading a damaged or foreign run folder's files may raise
+_UNREADABLE = (OSError, ValueError, KeyError, TypeError, IndexError, AttributeError, SafetensorError)
+
+
+def counts(run_dir: str | Path) -> bool:
+    """Whether `load_runs` counts this run folder: its files agree with its status.json."""
+    try:
+        _read_run(str(run_dir))
+    except (_Skip, *_UNREADABLE):
+        return False
+    return True
 
 
 def _unfinished(path: str) -> Skipped:

@@ -38,7 +38,8 @@ from multipolar_cli.training.config import ACTIVATIONS, TrainConfig, resolve
 from multipolar_cli.envs import DEFAULT_PHYSICS, EnvFamily, get_family
 from multipolar_cli.errors import UserError
 from multipolar_cli.fileio import (OWNER_FILE, atomic_write, atomic_write_json, atomic_write_text, failed_attempts,
-                                  make_owned_dir, remove)
+                                  make_owned_dir, remove, small_json)
+from multipolar_cli.report.runs import counts
 from multipolar_cli.training.heads import theta_agg
 from multipolar_cli.envs.instances import Instance, same_dynamics
 from multipolar_cli.training.policies import MultipolarPolicy, MultipolarSACPolicy
@@ -603,12 +604,12 @@ def write_episodes(run_dir: Path, episodes: EpisodeLog, config: dict, trained_st
 
 
 def completed_run(run_dir: Path) -> dict | None:
-    """The status of a finished run folder, or None."""
-    try:
-        status = json.loads((run_dir / "status.json").read_text())
-    except (OSError, ValueError):
+    """The status of a finished run folder whose files agree with it (as `report` counts runs) and that
+    holds its policy, or None: a damaged run is trained again, not kept."""
+    status = small_json(run_dir / "status.json")
+    if not (isinstance(status, dict) and status.get("status") == "done"):
         return None
-    return status if status.get("status") == "done" else None
+    return status if (run_dir / "policy.safetensors").is_file() and counts(run_dir) else None
 
 
 def save_target_policy(path: Path, model: BaseAlgorithm, config: dict) -> None:
