@@ -457,3 +457,22 @@ def test_resamples_are_bounded(tmp_path):
     proc = run_cli("report", str(tmp_path), "--resamples", str(10**9))
     assert proc.returncode == 2 and proc.stderr.strip() == \
         "error: --resamples must be between 100 and 1,000,000, got 1,000,000,000", proc.stderr
+
+
+def test_methods_or_seeds_missing_on_some_targets_are_warned(tmp_path):
+    """What an interrupted sweep leaves: the rows would compare means over different instances."""
+    from tests.conftest import run_cli
+
+    for name, method, k, target, seed in (("a", "mlp", 0, 8, 1), ("b", "mlp", 0, 9, 1), ("c", "multipolar", 4, 8, 1),
+                                          ("d", "mlp", 0, 8, 2)):
+        write_run(tmp_path, name, _episodes(), method=method, k=k, target=target, seed=seed, trained_steps=1000)
+    proc = run_cli("report", str(tmp_path), "--at", "1000")
+    assert proc.returncode == 0, proc.stderr
+    warned = [l for l in proc.stderr.splitlines() if l.startswith("warning: ")]
+    assert warned == [
+        "warning: cartpole: not every method ran on every target (multipolar (K=4) lacks target(s) 9): their rows "
+        "average over different instances (--targets chooses common ones, --paired pairs runs)",
+        "warning: cartpole mlp: not every target ran with every seed (1, 2): target(s) 9 lack some, so its mean "
+        "weights the others more"], proc.stderr
+    proc = run_cli("report", str(tmp_path), "--at", "1000", "--targets", "8")
+    assert proc.returncode == 0 and "warning" not in proc.stderr, proc.stderr

@@ -39,7 +39,7 @@ def _load(runs: Path, targets: str | None = None) -> list[Run]:
     does not."""
     from multipolar_cli.errors import UserError
     from multipolar_cli.report.runs import Skipped, load_runs
-    from multipolar_cli.report.stats import mixed_groups
+    from multipolar_cli.report.stats import mixed_groups, uneven_groups
 
     wanted = set(parse_ints(targets, "--targets")) if targets is not None else None  # refused before reading
     skipped: list[Skipped] = []
@@ -60,6 +60,8 @@ def _load(runs: Path, targets: str | None = None) -> list[Run]:
     for group in mixed_groups(loaded):  # of the runs that are reported
         _warn(f"{group} pools runs with different hyperparameters, budgets, instance files or numerics "
               f"(runs of multipolar versions whose numbers differ)")
+    for line in uneven_groups(loaded):
+        _warn(line)
     return loaded
 
 

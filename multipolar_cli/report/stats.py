@@ -26,9 +26,11 @@ from multipolar_cli.report.runs import (
     Group,
     Run,
     env_label,
+    env_order,
     group_key,
     group_label,
     grouped,
+    label,
 )
 from multipolar_cli.report.stratified import iqm_ci, poi_ci
 
@@ -257,6 +259,43 @@ def paired(runs: Iterable[Run], baseline: str, at: Sequence[int] | None = None, 
                          "baseline": str(base), "at": int(n), "mean_diff": math.nan, "lo": math.nan, "hi": math.nan,
                          "wins": sum(d > 0 for d in diffs), "n_pairs": len(diffs)})
     return _scored(rows, samples, "mean_diff", "n_pairs", cis, n_resamples, confidence, seed)
+
+
+def uneven_groups(runs: Iterable[Run]) -> list[str]:
+    """What makes a table's rows not like for like, one line each (an interrupted or changed sweep):
+
+    - in one env, methods that did not run on the same targets: their means average other instances;
+    - a group whose targets were not all run with the same seeds: its mean weights some targets more.
+    (Not the number of runs per (target, seed): RPL's source sets may share their first source, and
+    so their run, which is then counted once.)
+    """
+    cells: dict[Group, dict[int, set[int]]] = {}  # group -> target -> seeds
+    for r in runs:
+        cells.setdefault(group_key(r), {}).setdefault(r.target, set()).add(r.seed)
+    out = []
+    envs: dict[tuple[str, str], list[Group]] = {}
+    for g in sorted(cells, key=lambda g: (env_order(g.env, g.physics), g)):
+        envs.setdefault((g.env, g.physics), []).append(g)
+    for (env, physics), groups in envs.items():
+        every = set().union(*(cells[g] for g in groups))
+        lacking = [f"{label(g.method, g.k, g.design)} lacks target(s) {_ids(every - set(cells[g]))}"
+                   for g in groups if set(cells[g]) != every]
+        if lacking:
+            out.append(f"{env_label(env, physics)}: not every method ran on every target ({'; '.join(lacking[:3])}"
+                       f"{'; ...' if len(lacking) > 3 else ''}): their rows average over different instances "
+                       f"(--targets chooses common ones, --paired pairs runs)")
+    for g, targets in cells.items():
+        seeds = set().union(*targets.values())
+        short = sorted(t for t, s in targets.items() if s != seeds)
+        if short:
+            out.append(f"{group_label(g)}: not every target ran with every seed ({_ids(seeds)}): target(s) "
+                       f"{_ids(set(short))} lack some, so its mean weights the others more")
+    return out
+
+
+def _ids(ids: set[int]) -> str:
+    ids = sorted(ids)
+    return ", ".join(map(str, ids[:6])) + (f" and {len(ids) - 6} more" if len(ids) > 6 else "")
 
 
 def mixed_groups(runs: Iterable[Run]) -> list[str]:
