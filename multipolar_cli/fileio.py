@@ -33,7 +33,15 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], None]) -> Path
     os.close(fd)
     tmp_path = Path(tmp)
     try:
-        write(tmp_path)
+        try:
+            write(tmp_path)
+        except Exception as e:
+            # a writer that reports the OS's error in its own type (safetensors: "... (os error 28)"):
+            # as the OSError it is, so a full disk reads the same whatever was being written
+            code = re.search(r"\(os error (\d+)\)", str(e)) if not isinstance(e, OSError) else None
+            if code is None:
+                raise
+            raise OSError(int(code[1]), os.strerror(int(code[1])), str(path)) from None
         os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp's 0600 would make zoo files private to their writer
         os.replace(tmp_path, path)
     except BaseException:

@@ -113,3 +113,21 @@ def test_sigterm_cleans_up_like_ctrl_c(tiny_zoo, tmp_path):
         "terminated (unfinished runs were removed; finished ones are kept)")
     assert gone(proc.pid)
     assert not [d for d in runs.iterdir() if ".partial" in d.name]
+
+
+@pytest.mark.parametrize("jobs", ["1", "2"])
+def test_a_runs_folder_that_cannot_take_files_stops_every_run_in_one_line(tiny_zoo, tmp_path, jobs):
+    # a path just short of PATH_MAX: the folder can be made, no run folder inside it can (ENAMETOOLONG); a
+    # full disk (ENOSPC) or a read-only one (EROFS) stop the runs the same way
+    runs = tmp_path
+    while len(str(runs)) < 4096 - 40 - 201:
+        runs = runs / ("d" * 200)
+    runs = runs / ("d" * (4096 - 40 - len(str(runs)) - 1))
+    runs.mkdir(parents=True)
+    proc = run_cli("transfer", "--instances", str(tiny_zoo["cartpole"]), "--target", "4", "--method", "mlp",
+                   "--seed", "1,2,3", "--runs", str(runs), "-j", jobs, *TINY)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: File name too long: "), proc.stderr
+    assert "run(s) not finished: rerun the same command to resume once this is mended)" in lines[0]
+    assert list(runs.iterdir()) == []

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import multiprocessing as mp
 import os
 import queue
@@ -208,6 +209,17 @@ def _interrupt(pool: ProcessPoolExecutor, grace: float = 30.0) -> None:
     pool.shutdown(wait=False, cancel_futures=True)
 
 
+# a runs folder that cannot take any more files fails every run after this one: the sweep stops at once
+# (one line, exit 2) rather than train each remaining run to fail at its first write
+STOPS_EVERY_RUN = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.ENAMETOOLONG})
+
+
+def _stopped(e: OSError, left: int) -> UserError:
+    where = f": {e.filename}" if e.filename else ""
+    return UserError(f"{e.strerror or e}{where} (writing a run folder; {left} run(s) not finished: rerun the same "
+                     "command to resume once this is mended)")
+
+
 def _remove_debris(jobs: Sequence[Any]) -> None:
     from pathlib import Path
 
@@ -240,6 +252,11 @@ def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: C
                     outcomes[i] = Outcome(job.label, True, execute(job, lambda s, r, i=i: update(i, s, r)))
                 except UserError as e:
                     outcomes[i] = Outcome(job.label, False, error=str(e))
+                except OSError as e:
+                    if e.errno in STOPS_EVERY_RUN:
+                        raise _stopped(e, sum(o is None for o in outcomes)) from None
+                    outcomes[i] = Outcome(job.label, False, error=f"{type(e).__name__}: {e}")
+                    console.print(traceback.format_exc(), style="dim")
                 except Exception as e:  # noqa: BLE001 - one failing run must not stop a sweep
                     outcomes[i] = Outcome(job.label, False, error=f"{type(e).__name__}: {e}")
                     console.print(traceback.format_exc(), style="dim")
@@ -271,6 +288,10 @@ def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: C
                         outcomes[i] = Outcome(jobs[i].label, True, fut.result())
                     except UserError as e:
                         outcomes[i] = Outcome(jobs[i].label, False, error=str(e))
+                    except OSError as e:
+                        if e.errno in STOPS_EVERY_RUN:  # the others are stopped below, their folders removed
+                            raise _stopped(e, sum(o is None for o in outcomes)) from None
+                        outcomes[i] = Outcome(jobs[i].label, False, error=f"{type(e).__name__}: {e}")
                     except Exception as e:  # noqa: BLE001
                         outcomes[i] = Outcome(jobs[i].label, False, error=f"{type(e).__name__}: {e}")
                     view.finished(i, outcomes[i])
