@@ -131,3 +131,25 @@ def test_a_runs_folder_that_cannot_take_files_stops_every_run_in_one_line(tiny_z
     assert len(lines) == 1 and lines[0].startswith("error: File name too long: "), proc.stderr
     assert "run(s) not finished: rerun the same command to resume once this is mended)" in lines[0]
     assert list(runs.iterdir()) == []
+
+
+def test_a_killed_worker_restarts_the_unfinished_runs_in_a_new_pool(tiny_zoo, tmp_path):
+    runs, log = tmp_path / "runs", tmp_path / "stderr.txt"
+    proc = start(["transfer", "--instances", str(tiny_zoo["cartpole"]), "--target", "4", "--method", "mlp",
+                  "--seed", "1,2,3,4", "--runs", str(runs), "-j", "2", "--timesteps", "8192",
+                  "--set", "n_envs=2", "--set", "n_steps=64", "--set", "batch_size=64"], stderr=log.open("wb"))
+    deadline, victim = time.monotonic() + 120, None
+    while victim is None:  # a worker (not the CLI) training a run: killed as the OOM killer would
+        assert time.monotonic() < deadline and proc.poll() is None
+        for d in runs.glob("*.partial-*") if runs.is_dir() else ():
+            try:
+                pid = json.loads((d / "owner.json").read_text())["pid"]
+            except (OSError, ValueError, KeyError):
+                continue
+            if pid != proc.pid:
+                victim = pid
+        time.sleep(0.1)
+    os.kill(victim, signal.SIGKILL)
+    assert proc.wait(timeout=300) == 0, log.read_text()
+    assert "restarted" in log.read_text() and "unfinished run(s): a worker process died" in log.read_text()
+    assert len(finished(runs)) == 4

@@ -12,6 +12,7 @@ import time
 import traceback
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any
 
@@ -220,6 +221,45 @@ def _stopped(e: OSError, left: int) -> UserError:
                      "command to resume once this is mended)")
 
 
+POOL_RESTARTS = 2  # new pools for the unfinished runs after a worker died (as Ray's retries)
+
+
+def _pool_round(ctx: Any, q: Any, threads: int, workers: int, jobs: Sequence[Any], pending: list[int],
+                outcomes: list[Outcome | None], view: RunsView) -> bool:
+    """Run the `pending` jobs in one process pool, filling in their outcomes; True if the pool broke (a
+    worker died), which leaves the outcomes of the runs it was doing or had not started None."""
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(pending)), mp_context=ctx,
+                               initializer=_worker_init, initargs=(q, threads, os.getpid()))
+    broken = False
+    try:
+        futures = {pool.submit(_worker_run, i, jobs[i]): i for i in pending}
+        for fut in as_completed(futures):
+            i = futures[fut]
+            try:
+                outcomes[i] = Outcome(jobs[i].label, True, fut.result())
+            except BrokenProcessPool:
+                broken = True
+                continue
+            except UserError as e:
+                outcomes[i] = Outcome(jobs[i].label, False, error=str(e))
+            except OSError as e:
+                if e.errno in STOPS_EVERY_RUN:  # the others are stopped below, their folders removed
+                    raise _stopped(e, sum(o is None for o in outcomes)) from None
+                outcomes[i] = Outcome(jobs[i].label, False, error=f"{type(e).__name__}: {e}")
+            except Exception as e:  # noqa: BLE001
+                outcomes[i] = Outcome(jobs[i].label, False, error=f"{type(e).__name__}: {e}")
+            view.finished(i, outcomes[i])
+        pool.shutdown()
+    except BaseException:
+        # Ctrl-C reached the whole process group, or SIGTERM / SIGINT only this process: the
+        # workers get SIGINT, which removes their unfinished run folders, and are waited for;
+        # what a worker could not remove (stopped between two steps) goes after them
+        _interrupt(pool)
+        _remove_debris(jobs)
+        raise
+    return broken
+
+
 def _remove_debris(jobs: Sequence[Any]) -> None:
     from pathlib import Path
 
@@ -278,31 +318,25 @@ def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: C
 
             drainer = threading.Thread(target=drain, daemon=True)
             drainer.start()
-            pool = ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx,
-                                       initializer=_worker_init, initargs=(q, threads, os.getpid()))
             try:
-                futures = {pool.submit(_worker_run, i, job): i for i, job in enumerate(jobs)}
-                for fut in as_completed(futures):
-                    i = futures[fut]
-                    try:
-                        outcomes[i] = Outcome(jobs[i].label, True, fut.result())
-                    except UserError as e:
-                        outcomes[i] = Outcome(jobs[i].label, False, error=str(e))
-                    except OSError as e:
-                        if e.errno in STOPS_EVERY_RUN:  # the others are stopped below, their folders removed
-                            raise _stopped(e, sum(o is None for o in outcomes)) from None
-                        outcomes[i] = Outcome(jobs[i].label, False, error=f"{type(e).__name__}: {e}")
-                    except Exception as e:  # noqa: BLE001
-                        outcomes[i] = Outcome(jobs[i].label, False, error=f"{type(e).__name__}: {e}")
-                    view.finished(i, outcomes[i])
-                pool.shutdown()
-            except BaseException:
-                # Ctrl-C reached the whole process group, or SIGTERM / SIGINT only this process: the
-                # workers get SIGINT, which removes their unfinished run folders, and are waited for;
-                # what a worker could not remove (stopped between two steps) goes after them
-                _interrupt(pool)
-                _remove_debris(jobs)
-                raise
+                # a worker that dies (killed, out of memory) breaks the whole pool and every run in it: the
+                # unfinished runs go to a new pool, at most POOL_RESTARTS times
+                for restart in range(POOL_RESTARTS + 1):
+                    pending = [i for i, o in enumerate(outcomes) if o is None]
+                    if not pending:
+                        break
+                    if restart:
+                        _remove_debris(jobs)  # the dead pool's unfinished folders
+                        console.print(f"[yellow]restarted[/yellow] {len(pending)} unfinished run(s): a worker "
+                                      f"process died (killed, or out of memory)", highlight=False)
+                    broken = _pool_round(ctx, q, threads, workers, jobs, pending, outcomes, view)
+                    if not broken:
+                        break
+                for i, o in enumerate(outcomes):
+                    if o is None:
+                        outcomes[i] = Outcome(jobs[i].label, False, error=f"a worker process died {POOL_RESTARTS + 1} "
+                                              f"time(s) while it ran (killed, or out of memory): retries exhausted")
+                        view.finished(i, outcomes[i])
             finally:
                 stop.set()
                 drainer.join()
