@@ -205,3 +205,17 @@ def test_without_ray_a_one_line_error(tiny_zoo, tmp_path):
                             (["--address", "auto"], "--address and --cpus-per-run are for --backend ray")):
         proc = run_cli(*sweep_args(tiny_zoo, tmp_path / "r"), *extra)
         assert proc.returncode == 2 and fragment in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_an_address_where_nothing_answers_is_one_line_at_once(tiny_zoo, tmp_path):
+    import socket
+
+    with socket.socket() as s:  # a port just freed: nothing listens there
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    t0 = time.monotonic()
+    proc = run_cli(*sweep_args(tiny_zoo, tmp_path / "r"), "--backend", "ray", "--address", f"127.0.0.1:{port}")
+    assert proc.returncode == 2 and time.monotonic() - t0 < 60  # Ray's own retries took 13 minutes, deaf to Ctrl-C
+    assert proc.stderr.strip() == f"error: --address 127.0.0.1:{port}: nothing answers there (Connection refused): " \
+        "start the cluster's head with `ray start --head`, or give its address (HOST:6379 by default)", proc.stderr
+    assert not (tmp_path / "r").exists()

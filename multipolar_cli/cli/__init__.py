@@ -89,6 +89,6 @@ def main() -> None:
             _early_ci.pop().close()
     if rc == 130:  # Ctrl-C (typer may return it as an exit code) or SIGTERM
         what = "terminated" if _signal else "interrupted"
-        err.print(what + _INTERRUPTED.get(sys.argv[1] if len(sys.argv) > 1 else "", ""), markup=False)
+        err.print(what + _INTERRUPTED.get(sys.argv[1] if len(sys.argv) > 1 else "", ""), markup=False, soft_wrap=True)
         sys.exit(128 + _signal[0] if _signal else 130)
     sys.exit(rc if isinstance(rc, int) else 0)

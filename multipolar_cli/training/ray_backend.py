@@ -22,7 +22,9 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import tempfile
+import threading
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -134,12 +136,35 @@ def connect(ray: Any, address: str | None, num_cpus: int | None) -> bool:
 
     if ray.is_initialized():  # a caller's own session (library use, tests)
         return False
+    if address is not None:
+        _check_reachable(address)
+    # Ray's own SIGTERM handler dumps a stack trace and aborts: SIGTERM keeps meaning Ctrl-C here
+    on_sigterm = signal.getsignal(signal.SIGTERM) if threading.current_thread() is threading.main_thread() else None
     try:
         ray.init(address=address or "local", num_cpus=num_cpus if address is None else None, include_dashboard=False,
                  log_to_driver=False, logging_level=logging.WARNING)
     except ConnectionError as e:
         raise UserError(f"--address {address}: cannot connect to a Ray cluster ({str(e).splitlines()[0]})") from None
+    finally:
+        if on_sigterm is not None:
+            signal.signal(signal.SIGTERM, on_sigterm)
     return True
+
+
+def _check_reachable(address: str, timeout: float = 10.0) -> None:
+    """A cluster's HOST:PORT answers, or one line: Ray itself retries an address where nothing listens
+    for many minutes, deaf to Ctrl-C. ("auto" and ray:// client addresses are Ray's to find.)"""
+    import socket
+
+    host, _, port = address.rpartition(":")
+    if address == "auto" or "://" in address or not host or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except (OSError, ValueError) as e:
+        why = e.strerror if isinstance(e, OSError) and e.strerror else str(e) or type(e).__name__
+        raise UserError(f"--address {address}: nothing answers there ({why}): start the cluster's head with "
+                        f"`ray start --head`, or give its address (HOST:6379 by default)") from None
 
 
 def _resolve_payloads(ray: Any, jobs: Sequence[Any], todo: list[int]) -> tuple[dict[int, list], dict[int, str]]:
