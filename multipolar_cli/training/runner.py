@@ -55,10 +55,12 @@ _RUNNING = False  # a worker is inside a job (SIGINT must let it remove its unfi
 
 def _worker_init(q: Any, threads: int, parent: int) -> None:
     global _QUEUE
+    # first: a Ctrl-C while torch is still importing (set_threads, ~2 s) ends the worker quietly, not in
+    # the pool's "Exception in initializer" traceback
+    signal.signal(signal.SIGINT, _worker_sigint)
     _QUEUE = q
     _die_with_parent(parent)
     set_threads(threads)
-    signal.signal(signal.SIGINT, _worker_sigint)
 
 
 def _worker_sigint(signum: int, frame: Any) -> None:
