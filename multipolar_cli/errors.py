@@ -3,6 +3,7 @@ shows a value it did not make."""
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 
@@ -25,3 +26,10 @@ def described(value: Any) -> str:
         return repr(value[:40]) + ("..." if len(value) > 40 else "")
     name = {dict: "object", list: "list"}.get(type(value), type(value).__name__)
     return f"{'an' if name[0] in 'aeiou' else 'a'} {name}"
+
+
+def not_a_file(path: os.PathLike | str) -> str:
+    """Why `path`, which is not a regular file, cannot be read as one: for "X <reason>" messages."""
+    if os.path.isdir(path):
+        return "is a folder, not a file"
+    return "is not a regular file" if os.path.lexists(path) else "does not exist"

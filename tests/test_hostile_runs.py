@@ -78,6 +78,7 @@ DAMAGE = {
     "k-huge": (lambda d: _set_meta(d, k="-" + "9" * 4000), "invalid run metadata"),
     "name-list": (lambda d: _set_meta(d, name="[1]"), "invalid run metadata"),
     "env-list": (lambda d: _set_meta(d, env='["a"]'), "invalid run metadata"),
+    "method-escape": (lambda d: _set_meta(d, method=json.dumps("mlp\x1b]0;owned\x07")), "invalid run metadata"),
     "method-empty": (lambda d: _set_meta(d, method='""'), "invalid run metadata"),
     "name-missing": (lambda d: _meta_text(d, json.dumps({"env": "cartpole"})), "invalid run metadata"),
     "physics-object": (lambda d: _set_meta(d, physics='{"a": 1}'), "invalid run metadata"),

@@ -317,6 +317,6 @@ def test_zoo_evaluate_takes_a_controller_on_a_target(tiny_zoo, plugin_path):
     assert proc.returncode == 0, proc.stderr
     row, = json.loads(proc.stdout)
     assert row["id"] == "cartpole-pd" and row["source_mean"] > row["random_mean"]
-    own = subprocess.run([sys.executable, "-m", "multipolar_cli", "zoo", "evaluate", "plugin:cartpole-pd"],
-                         env=env, capture_output=True, text=True, timeout=600)
-    assert own.returncode == 2 and "--instances" in own.stderr
+    stock = subprocess.run([sys.executable, "-m", "multipolar_cli", "zoo", "evaluate", "plugin:cartpole-pd"],
+                           env=env, capture_output=True, text=True, timeout=600)
+    assert stock.returncode == 0 and "stock env" in stock.stdout, stock.stderr  # no instance of its own

@@ -196,8 +196,10 @@ def load_target(run_dir: str | Path, zoo: str | Path | None = None, trust_code: 
     try:
         return _build(meta, tensors, zoo, trust_code, f"{path}: the target instance")
     except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as e:  # a tampered or foreign file
+        # torch's load_state_dict says what in its second line ("Missing key(s) ...", "size mismatch ...")
+        lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()][:2]
         raise UserError(f"{path} does not describe a loadable target ({type(e).__name__}: "
-                        f"{str(e).splitlines()[0] if str(e) else ''})") from None
+                        f"{' '.join(lines)[:300]})") from None
 
 
 MAX_META_DEPTH = 16  # a run's metadata nests a few levels (sources > record > provenance)

@@ -306,6 +306,8 @@ def _checked(keys: dict[str, Any], file: str) -> dict[str, Any]:
             continue
         if not (_is_int(value) if kind is _COUNT else isinstance(value, str) and (value or kind is _TEXT)):
             raise _Skip("invalid run metadata", f"{file}: {key} is {described(value)}, expected {kind}")
+        if isinstance(value, str) and not value.isprintable():  # an escape sequence would reach the terminal
+            raise _Skip("invalid run metadata", f"{file}: {key} holds control characters")
     return keys
 
 

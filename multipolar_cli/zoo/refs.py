@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from multipolar_cli.envs.base import DEFAULT_PHYSICS
-from multipolar_cli.errors import UserError
+from multipolar_cli.errors import UserError, not_a_file
 from multipolar_cli.zoo.controllers import ENTRY_POINTS, Controller
 from multipolar_cli.zoo.store import (ID_PATTERN, V1_FIELDS, SourceMeta, SpaceSpec, Zoo, ZooEntry, actor_tensors,
                                       complete_meta, content_hash, load_source)
@@ -220,7 +220,7 @@ def _resolve_sb3(ref: str, path: Path, family: Any, vecnormalize: Path | None = 
         raise UserError(f"source reference {ref!r}: an SB3 model needs the target's env to be known")
     path = path.absolute()
     if not path.is_file():
-        raise UserError(f"source reference {ref!r}: {path} does not exist")
+        raise UserError(f"source reference {ref!r}: {path} {not_a_file(path)}")
     if vecnormalize is None:  # where RL Zoo and huggingface_sb3 put it, as `zoo import-sb3` looks
         vecnormalize, _ = find_vecnormalize(path)
     params = family.default_params()

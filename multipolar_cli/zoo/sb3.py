@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from multipolar_cli.envs.base import DEFAULT_PHYSICS, EnvFamily
-from multipolar_cli.errors import UserError, described
+from multipolar_cli.errors import UserError, described, not_a_file
 from multipolar_cli.zoo.sources import SourceActor
 
 # SB3's default `activation_fn` per policy (policies.py, sac/td3/dqn policies.py)
@@ -59,7 +59,9 @@ MAX_TENSORS = 4096
 
 
 def _mb(n: int) -> str:
-    return f"{n / (1 << 20):.0f} MB"
+    """A size for messages: whole MB, or the bytes where rounding would hide a difference ("16 MB, more
+    than the 16 MB allowed")."""
+    return f"{n // (1 << 20)} MB" if n % (1 << 20) == 0 else f"{n:,} bytes"
 
 
 # ----------------------------------------------------------------------------------------------
@@ -177,7 +179,7 @@ def read_sb3_zip(path: str | Path) -> SB3Zip:
     """Open an SB3 model zip: `data` as JSON, `policy.pth` as tensors; nothing else is read."""
     path = Path(path)
     if not path.is_file():
-        raise UserError(f"SB3 model {path} does not exist")
+        raise UserError(f"SB3 model {path} {not_a_file(path)}")
     size = path.stat().st_size
     if size > MAX_ZIP_BYTES:
         raise UserError(f"SB3 model {path.name}: {_mb(size)}, more than the {_mb(MAX_ZIP_BYTES)} allowed")
@@ -199,8 +201,8 @@ def read_sb3_zip(path: str | Path) -> SB3Zip:
         raise UserError(f"SB3 model {label}: no {missing} in the zip (truncated, or not a Stable-Baselines3 model)")
     try:
         data = json.loads(data_raw.decode("utf-8"))
-    except (UnicodeDecodeError, ValueError):
-        raise UserError(f"SB3 model {label}: its data member is not JSON") from None
+    except (UnicodeDecodeError, ValueError) as e:  # (a ValueError too: an int of 5,000 digits, past Python's limit)
+        raise UserError(f"SB3 model {label}: its data member is not JSON this reads ({str(e)[:120]})") from None
     except RecursionError:  # json's decoder recurses per level: '[' * 100000 fits in MAX_DATA_BYTES
         raise UserError(f"SB3 model {label}: its data member nests JSON too deeply") from None
     if not isinstance(data, dict):
@@ -415,7 +417,7 @@ def read_vecnormalize(path: str | Path) -> VecNormStats:
     path = Path(path)
     label = path.name
     if not path.is_file():
-        raise UserError(f"VecNormalize file {path} does not exist")
+        raise UserError(f"VecNormalize file {path} {not_a_file(path)}")
     size = path.stat().st_size
     if size > MAX_VECNORMALIZE_BYTES:
         raise UserError(f"VecNormalize file {label}: {_mb(size)}, more than the {_mb(MAX_VECNORMALIZE_BYTES)} allowed")
@@ -683,7 +685,8 @@ def _check_spaces(model: SB3Zip, obs_spec: Any, act_spec: Any) -> None:
     if obs_type is not None and obs_type != "Box":
         raise UserError(f"{label}: observes a {obs_type} space; only flat Box observations are supported")
     if isinstance(obs.get("_shape"), list) and obs["_shape"] != obs_spec.shape:
-        raise UserError(f"{label}: observes shape {tuple(obs['_shape'])}, the env gives {tuple(obs_spec.shape)}")
+        shape = str(tuple(obs["_shape"][:8]))[:-1] + (", ...)" if len(obs["_shape"]) > 8 else ")")  # (a 10^6-long one)
+        raise UserError(f"{label}: observes shape {shape[:200]}, the env gives {tuple(obs_spec.shape)}")
     act_type, act = _space(model.data, "action_space")
     if act_type is not None and act_type not in ("Box", "Discrete"):
         raise UserError(f"{label}: acts in a {act_type} space; only Discrete and Box actions are supported")

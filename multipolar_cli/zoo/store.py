@@ -27,7 +27,7 @@ from safetensors.numpy import save_file
 
 from multipolar_cli import __version__
 from multipolar_cli.envs.base import DEFAULT_PHYSICS
-from multipolar_cli.errors import UserError
+from multipolar_cli.errors import UserError, not_a_file
 from multipolar_cli.fileio import atomic_write
 from multipolar_cli.zoo.controllers import PREFLIGHT_ROWS, Controller, preflight
 from multipolar_cli.zoo.sources import SourceActor
@@ -233,7 +233,7 @@ def load_source(path: str | Path, expected_id: str | None = None) -> ZooEntry:
     """Read and fully check a zoo file; its id must be its file name (or `expected_id`)."""
     path = Path(path)
     if not path.is_file():
-        raise UserError(f"zoo entry {path.stem}: {path} does not exist")
+        raise UserError(f"zoo entry {path.stem}: {path} {not_a_file(path)}")
     meta, tensors = _read(path)
     if content_hash(tensors, meta) != meta.content_hash:
         raise UserError(f"zoo entry {meta.id}: content hash mismatch, the file is corrupt")
@@ -294,7 +294,7 @@ def upgrade_v1(path: str | Path) -> Path:
     why only the user can ask for this (`multipolar upgrade`)."""
     path = Path(path)
     if not path.is_file():
-        raise UserError(f"zoo entry {path.stem}: {path} does not exist")
+        raise UserError(f"zoo entry {path.stem}: {path} {not_a_file(path)}")
     try:
         with safe_open(str(path), framework="np") as f:
             raw = json.loads((f.metadata() or {})[META_KEY])
