@@ -180,6 +180,12 @@ def test_sources_from_another_family(transfer_args, tiny_zoo, tmp_path):
     assert not (tmp_path / "runs").exists()
 
 
+def test_a_zoo_folder_that_is_not_there_is_refused(transfer_args, tmp_path):
+    assert_user_error(run_cli(*transfer_args(**{"--zoo": str(tmp_path / "no-zoo"), "--method": "mlp"})),
+                      f"--zoo {tmp_path / 'no-zoo'}: no such folder")
+    assert not (tmp_path / "runs").exists()
+
+
 def test_own_instance_source_is_refused(transfer_args, tmp_path):
     assert_user_error(run_cli(*transfer_args(**{"--target": "2"})), "target's own instance")
     assert not (tmp_path / "runs").exists()

@@ -86,7 +86,7 @@ def test_envs_lists_the_plugin_after_the_builtins(pendulum):
     assert [e["env"] for e in listing] == [*BUILTIN, "pendulum"]
     p = listing[-1]
     assert p["env_id"] == "Pendulum-v1" and p["algorithm"] == "sac" and list(p["params"]) == ["m", "l", "g", "max_torque"]
-    assert p["plugin"] == {"ref": "multipolar_pendulum:FAMILY", "from": "multipolar-pendulum 0.1.0"}
+    assert p["plugin"] == {"ref": "multipolar_pendulum:FAMILY", "from": "multipolar-pendulum 0.1.0", "preset_error": None}
     assert all("plugin" not in e for e in listing[:-1])
     proc = run_cli("envs", env=pendulum, check=True)
     assert "pendulum: Pendulum-v1, SAC, plugin from multipolar-pendulum 0.1.0" in proc.stdout

@@ -128,6 +128,10 @@ def test_unreadable_runs_are_reported_not_hidden(tmp_path):
 def test_load_runs_errors(tmp_path):
     with pytest.raises(UserError, match="does not exist"):
         load_runs(tmp_path / "nope")
+    (tmp_path / "afile").write_text("")
+    with pytest.raises(UserError, match="afile is not a folder"):
+        load_runs(tmp_path / "afile")
+    (tmp_path / "afile").unlink()
     (tmp_path / "x.partial").mkdir()
     (tmp_path / "x.partial" / "config.json").write_text("{}")
     with pytest.raises(UserError, match="no finished runs"):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Annotated
 
@@ -35,7 +36,8 @@ def clean(
         return
     kept = remove(found)
     for p in kept:
-        err.print(f"could not remove {p}", highlight=False)
+        why = "" if os.access(p.parent, os.W_OK) else f" (no permission to change {p.parent})"
+        err.print(f"could not remove {p}{why}", highlight=False)
     err.print(f"removed {len(found) - len(kept)} leftover(s)", highlight=False)
     if kept:
         raise typer.Exit(1)

@@ -149,6 +149,8 @@ def _targets_setup(methods: str, flag: str, instances_file: Path, config: Option
     for m in method_list:
         if m not in ALL_METHODS:
             raise UserError(f"unknown method {m!r} (known: {', '.join(ALL_METHODS)})")
+    if zoo is not None and not zoo.is_dir():  # a mistyped --zoo is not an empty zoo
+        raise UserError(f"--zoo {zoo}: {'not a folder' if zoo.exists() else 'no such folder'}")
     inst_set = instances.read(instances_file)
     family = get_family(inst_set.family)
     cfg = resolve(family, _overrides(config, sets), timesteps)

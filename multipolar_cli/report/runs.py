@@ -143,7 +143,7 @@ def load_runs(root: str | Path, skipped: list[Skipped] | None = None,
     """
     root = Path(root)
     if not root.is_dir():
-        raise UserError(f"runs folder {root} does not exist")
+        raise UserError(f"runs folder {root} {'is not a folder' if root.exists() else 'does not exist'}")
     runs: list[Run] = []
     skips: list[Skipped] = []
 
