@@ -16,6 +16,28 @@ import pytest
 
 from tests.conftest import run_cli
 
+
+def _kills_its_worker(obs: np.ndarray) -> np.ndarray:
+    """A source that acts in the CLI's own process (its check before training) and kills any worker
+    process it runs in: a run that the OOM killer ends every time."""
+    import multiprocessing
+
+    if multiprocessing.parent_process() is not None:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return (obs[:, 2] > 0).astype(np.int64)
+
+
+def _killer():
+    from gymnasium import spaces
+
+    from multipolar_cli.zoo.controllers import Controller
+
+    return Controller("killer", family="cartpole", act=_kills_its_worker, observation_shape=(4,),
+                      action_space=spaces.Discrete(2))
+
+
+KILLER = _killer()
+
 TINY = ["--timesteps", "256", "--set", "n_envs=2", "--set", "n_steps=64", "--set", "batch_size=64"]
 
 
@@ -151,5 +173,18 @@ def test_a_killed_worker_restarts_the_unfinished_runs_in_a_new_pool(tiny_zoo, tm
         time.sleep(0.1)
     os.kill(victim, signal.SIGKILL)
     assert proc.wait(timeout=300) == 0, log.read_text()
-    assert "restarted" in log.read_text() and "unfinished run(s): a worker process died" in log.read_text()
+    text = log.read_text()
+    assert "unfinished run(s) in a new pool: a worker process died" in text
+    assert "restarted cartpole-mlp" in text and "its worker (pid " in text  # the run that was killed, by name
     assert len(finished(runs)) == 4
+
+
+def test_a_run_that_kills_its_worker_every_time_fails_alone(tiny_zoo, tmp_path):
+    runs = tmp_path / "runs"
+    proc = run_cli("transfer", "--instances", str(tiny_zoo["cartpole"]), "--target", "4", "--method", "mlp,multipolar",
+                   "--sources", "py:tests.test_kill:KILLER", "--seed", "1,2", "--runs", str(runs), "-j", "2", *TINY)
+    assert proc.returncode == 1, proc.stderr
+    failed = [l for l in proc.stderr.splitlines() if l.startswith("failed ")]
+    assert len(failed) == 2 and all("cartpole-multipolar" in l and "its worker process died 3 time(s) (killed, or "
+                                    "out of memory): retries exhausted" in l for l in failed), proc.stderr
+    assert sorted(d.split("-k0-")[0] for d in finished(runs)) == ["cartpole-mlp", "cartpole-mlp"]  # the others ran

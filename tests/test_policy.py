@@ -264,11 +264,13 @@ def test_a_damaged_finished_run_is_trained_again_not_kept(tmp_path):
     whole = {f: (run / f).read_bytes() for f in ("episodes.csv", "policy.safetensors")}
     assert training.run_transfer(job, lambda steps, mean_return: None)["skipped"]  # whole: kept
     for damage in (lambda: (run / "episodes.csv").write_bytes(whole["episodes.csv"][:-5]),  # cut short
-                   lambda: (run / "policy.safetensors").unlink()):
+                   lambda: (run / "episodes.safetensors").write_bytes(b"\0" * 64)):
         damage()
         assert training.completed_run(run) is None
         assert not training.run_transfer(job, lambda steps, mean_return: None)["skipped"]
         assert {f: (run / f).read_bytes() for f in whole} == whole  # the same seed: the same run again
+    (run / "policy.safetensors").unlink()  # as results/table7 keeps its runs: what report counts is kept
+    assert training.run_transfer(job, lambda steps, mean_return: None)["skipped"]
     assert [r.name for r in load_runs(tmp_path)] == [job.name] and not list(tmp_path.glob("*.partial-*"))
 
 

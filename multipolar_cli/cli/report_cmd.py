@@ -34,9 +34,9 @@ TargetsOpt = Annotated[Optional[str], typer.Option("--targets", help="Only runs 
                                                  "8-19 (the targets a sweep still running has finished).")]
 
 
-def _load(runs: Path, targets: str | None = None) -> list[Run]:
+def _load(runs: Path, targets: str | None = None, coverage: bool = True) -> list[Run]:
     """The runs that count (on `targets` only, if given), with a warning per reason for every folder that
-    does not."""
+    does not (and, with `coverage`, where the rows would not be like for like: `uneven_groups`)."""
     from multipolar_cli.errors import UserError
     from multipolar_cli.report.runs import Skipped, load_runs
     from multipolar_cli.report.stats import mixed_groups, uneven_groups
@@ -60,7 +60,7 @@ def _load(runs: Path, targets: str | None = None) -> list[Run]:
     for group in mixed_groups(loaded):  # of the runs that are reported
         _warn(f"{group} pools runs with different hyperparameters, budgets, instance files or numerics "
               f"(runs of multipolar versions whose numbers differ)")
-    for line in uneven_groups(loaded):
+    for line in uneven_groups(loaded) if coverage else ():
         _warn(line)
     return loaded
 
@@ -133,11 +133,13 @@ def report(
             stats as rep,  # numpy and safetensors: after the child has started
         )
 
-        loaded = _load(runs, targets)
+        loaded = _load(runs, targets, coverage=False)
         if paired is not None:
             rows = rep.paired(loaded, paired, budgets, resamples, confidence, seed, cis=cis)
         else:
             rows = rep.summarize(loaded, budgets, resamples, confidence, seed, cis=cis, stats=chosen, poi=poi)
+    for line in rep.uneven_groups(loaded) if paired is None else ():  # (after the rows: an error comes alone;
+        _warn(line)  # pairs are by target and seed already)
     from multipolar_cli.report import tables
     from multipolar_cli.report.runs import group_label
 

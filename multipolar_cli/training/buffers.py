@@ -44,9 +44,7 @@ class SourcesReplayBuffer(_SharedToTorch, DictReplayBuffer):
                  handle_timeout_termination: bool = True):
         super().__init__(buffer_size, observation_space, action_space, device, n_envs, optimize_memory_usage,
                          handle_timeout_termination)
-        # SB3's arrays per key go (np.zeros never written: never memory), each key keeps a column range
-        self.observations = self.next_observations = None  # type: ignore[assignment]
-        self._keys, start = [], 0
+        self._keys, start = [], 0  # each key keeps a column range of the joint rows
         for key, space in observation_space.spaces.items():
             width = int(np.prod(space.shape))
             self._keys.append((key, slice(start, start + width), tuple(space.shape), np.dtype(space.dtype)))
@@ -55,6 +53,29 @@ class SourcesReplayBuffer(_SharedToTorch, DictReplayBuffer):
         self._dtype = np.result_type(*(space.dtype for space in observation_space.spaces.values()))
         self.joint_observations = np.zeros((self.buffer_size, self.n_envs, start), dtype=self._dtype)
         self.joint_next_observations = np.zeros((self.buffer_size, self.n_envs, start), dtype=self._dtype)
+
+    # SB3's per-key arrays are views of the joint ones (for readers such as the NaN diagnosis); the arrays
+    # SB3's __init__ assigns are dropped (np.zeros never written: never memory)
+    @property
+    def observations(self) -> dict[str, np.ndarray]:  # type: ignore[override]
+        return self._views(getattr(self, "joint_observations", None))
+
+    @observations.setter
+    def observations(self, value: Any) -> None:
+        pass
+
+    @property
+    def next_observations(self) -> dict[str, np.ndarray]:  # type: ignore[override]
+        return self._views(getattr(self, "joint_next_observations", None))
+
+    @next_observations.setter
+    def next_observations(self, value: Any) -> None:
+        pass
+
+    def _views(self, joint: np.ndarray | None) -> dict[str, np.ndarray]:
+        if joint is None:  # (during SB3's __init__)
+            return {}
+        return {key: joint[..., cols].reshape(*joint.shape[:2], *shape) for key, cols, shape, _ in self._keys}
 
     def add(self, obs: dict[str, np.ndarray], next_obs: dict[str, np.ndarray], action: np.ndarray,
             reward: np.ndarray, done: np.ndarray, infos: list[dict[str, Any]]) -> None:

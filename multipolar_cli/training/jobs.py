@@ -604,12 +604,12 @@ def write_episodes(run_dir: Path, episodes: EpisodeLog, config: dict, trained_st
 
 
 def completed_run(run_dir: Path) -> dict | None:
-    """The status of a finished run folder whose files agree with it (as `report` counts runs) and that
-    holds its policy, or None: a damaged run is trained again, not kept."""
+    """The status of a finished run folder whose files agree with it (as `report` counts runs), or None:
+    a damaged run is trained again, not kept. (Not its policy: results/table7's runs are kept without.)"""
     status = small_json(run_dir / "status.json")
     if not (isinstance(status, dict) and status.get("status") == "done"):
         return None
-    return status if (run_dir / "policy.safetensors").is_file() and counts(run_dir) else None
+    return status if counts(run_dir) else None
 
 
 def save_target_policy(path: Path, model: BaseAlgorithm, config: dict) -> None:

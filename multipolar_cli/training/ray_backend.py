@@ -157,8 +157,10 @@ def _check_reachable(address: str, timeout: float = 10.0) -> None:
     import socket
 
     host, _, port = address.rpartition(":")
-    if address == "auto" or "://" in address or not host or not port.isdigit():
+    if address == "auto" or "://" in address or not host or not (port.isascii() and port.isdigit()):
         return
+    if not 0 < int(port) < 65536:
+        raise UserError(f"--address {address}: {port} is not a port (1 to 65535)")
     try:
         socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
     except (OSError, ValueError) as e:

@@ -93,6 +93,7 @@ def _worker_run(index: int, job: Any) -> dict[str, Any]:
         _QUEUE.put((index, os.getpid(), steps, mean_return))
 
     _RUNNING = True
+    report(0, None)  # started: which runs a pool that breaks was running
     try:
         return execute(job, report)
     except KeyboardInterrupt:  # its run folder is removed; exit rather than take the pool's next job
@@ -165,6 +166,11 @@ class RunsView:
                 self.progress.update(self.bars[index], completed=self.steps[index],
                                      info=f"{self.steps[index]:,}/{self.total[index]:,} steps, return {ret}")
 
+    def running(self) -> dict[int, int]:
+        """{job index: its worker's pid} of the runs that have reported and not finished."""
+        with self._lock:
+            return dict(self.pids)
+
     def finished(self, index: int, outcome: Outcome) -> None:
         with self._lock:
             self.ended.add(index)
@@ -219,17 +225,18 @@ STOPS_EVERY_RUN = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.ENAM
 
 def _stopped(e: OSError, left: int) -> UserError:
     where = f": {e.filename}" if e.filename else ""
-    return UserError(f"{e.strerror or e}{where} (writing a run folder; {left} run(s) not finished: rerun the same "
-                     "command to resume once this is mended)")
+    return UserError(f"{e.strerror or e}{where} ({left} run(s) not finished: rerun the same command to resume "
+                     "once this is mended)")
 
 
-POOL_RESTARTS = 2  # new pools for the unfinished runs after a worker died (as Ray's retries)
+POOL_RESTARTS = 2  # times a run may be in flight when its pool breaks and still be retried (as Ray's)
 
 
 def _pool_round(ctx: Any, q: Any, threads: int, workers: int, jobs: Sequence[Any], pending: list[int],
-                outcomes: list[Outcome | None], view: RunsView) -> bool:
-    """Run the `pending` jobs in one process pool, filling in their outcomes; True if the pool broke (a
-    worker died), which leaves the outcomes of the runs it was doing or had not started None."""
+                outcomes: list[Outcome | None], view: RunsView) -> set[int] | None:
+    """Run the `pending` jobs in one process pool, filling in their outcomes. None if all ran; if the pool
+    broke (a worker died), which leaves the outcomes of the runs it was doing or had not started None,
+    the pids of the workers that died on their own (the pool then terminates the others: SIGTERM)."""
     pool = ProcessPoolExecutor(max_workers=min(workers, len(pending)), mp_context=ctx,
                                initializer=_worker_init, initargs=(q, threads, os.getpid()))
     broken = False
@@ -259,7 +266,10 @@ def _pool_round(ctx: Any, q: Any, threads: int, workers: int, jobs: Sequence[Any
         _interrupt(pool)
         _remove_debris(jobs)
         raise
-    return broken
+    if not broken:
+        return None
+    procs = (getattr(pool, "_processes", None) or {}).items()  # (the pool keeps its dead workers here)
+    return {pid for pid, p in procs if p.exitcode is not None and p.exitcode != -signal.SIGTERM}
 
 
 def _remove_debris(jobs: Sequence[Any]) -> None:
@@ -321,24 +331,29 @@ def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: C
             drainer = threading.Thread(target=drain, daemon=True)
             drainer.start()
             try:
-                # a worker that dies (killed, out of memory) breaks the whole pool and every run in it: the
-                # unfinished runs go to a new pool, at most POOL_RESTARTS times
-                for restart in range(POOL_RESTARTS + 1):
-                    pending = [i for i, o in enumerate(outcomes) if o is None]
-                    if not pending:
+                # a worker that dies (killed, out of memory) breaks the whole pool: the unfinished runs go to
+                # a new pool; a run that was in flight at POOL_RESTARTS + 1 breaks fails (as Ray's retries)
+                deaths = [0] * len(jobs)
+                while pending := [i for i, o in enumerate(outcomes) if o is None]:
+                    before = view.running()
+                    dead = _pool_round(ctx, q, threads, workers, jobs, pending, outcomes, view)
+                    if dead is None:
                         break
-                    if restart:
-                        _remove_debris(jobs)  # the dead pool's unfinished folders
-                        console.print(f"[yellow]restarted[/yellow] {len(pending)} unfinished run(s): a worker "
-                                      f"process died (killed, or out of memory)", highlight=False)
-                    broken = _pool_round(ctx, q, threads, workers, jobs, pending, outcomes, view)
-                    if not broken:
-                        break
-                for i, o in enumerate(outcomes):
-                    if o is None:
-                        outcomes[i] = Outcome(jobs[i].label, False, error=f"a worker process died {POOL_RESTARTS + 1} "
-                                              f"time(s) while it ran (killed, or out of memory): retries exhausted")
-                        view.finished(i, outcomes[i])
+                    time.sleep(0.5)  # the drain thread's last reports of the dead pool (it polls every 0.2 s)
+                    # the runs of the workers that died; else those that started in that pool; else the first
+                    now = {i: pid for i, pid in view.running().items() if outcomes[i] is None}
+                    hit = [i for i, pid in now.items() if pid in dead] or \
+                        [i for i, pid in now.items() if before.get(i) != pid] or pending[:workers]
+                    for i in hit:
+                        deaths[i] += 1
+                        if deaths[i] > POOL_RESTARTS:
+                            outcomes[i] = Outcome(jobs[i].label, False, error=f"its worker process died {deaths[i]} "
+                                                  "time(s) (killed, or out of memory): retries exhausted")
+                            view.finished(i, outcomes[i])
+                    _remove_debris(jobs)  # the dead pool's unfinished folders
+                    if left := sum(o is None for o in outcomes):
+                        console.print(f"[yellow]restarting[/yellow] {left} unfinished run(s) in a new pool: a worker "
+                                      "process died (killed, or out of memory)", highlight=False)
             finally:
                 stop.set()
                 drainer.join()

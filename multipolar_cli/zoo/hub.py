@@ -236,6 +236,8 @@ def _where(repo_id: str, revision: str | None, commit: str | None = None) -> str
 
 
 def _snapshot(repo_id: str, revision: str | None, patterns: Sequence[str]) -> tuple[Path, str, list[Path]]:
+    # (also with a sha the Hub sent, as `push` passes: huggingface_hub files it under refs/<revision>)
+    _check_revision(repo_id, revision)
     from huggingface_hub import constants, snapshot_download
     from huggingface_hub.errors import HFValidationError
 
@@ -327,6 +329,7 @@ def _checked_listing(repo_id: str, revision: str | None, patterns: Sequence[str]
 
 
 def _download(repo_id: str, revision: str | None, sha: str, name: str, size: int) -> str:
+    _check_revision(repo_id, revision)
     """One file into the Hub cache, its download stopped as soon as more than `size` bytes arrive (huggingface_hub
     would take whatever the server sends and compare only at the end)."""
     from huggingface_hub import hf_hub_download
