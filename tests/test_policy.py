@@ -216,6 +216,22 @@ def test_an_interrupted_run_leaves_nothing_behind(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_the_joint_replay_buffer_shows_each_key_as_sb3s_does():
+    from gymnasium import spaces
+
+    from multipolar_cli.training.buffers import SourcesReplayBuffer
+
+    space = spaces.Dict({"obs": spaces.Box(-np.inf, np.inf, (3,), np.float32),
+                         "sources": spaces.Box(-1, 1, (2, 2), np.float32)})
+    buf = SourcesReplayBuffer(4, space, spaces.Box(-1, 1, (2,), np.float32), device="cpu", n_envs=2)
+    obs = {"obs": np.arange(6, dtype=np.float32).reshape(2, 3), "sources": np.full((2, 2, 2), 0.5, np.float32)}
+    nxt = {"obs": np.full((2, 3), np.nan, np.float32), "sources": -obs["sources"]}
+    buf.add(obs, nxt, np.zeros((2, 2), np.float32), np.zeros(2), np.zeros(2), [{}, {}])
+    assert buf.observations["obs"].shape == (2, 2, 3) and buf.observations["sources"].shape == (2, 2, 2, 2)
+    assert np.array_equal(buf.observations["obs"][0], obs["obs"]) and np.all(buf.next_observations["sources"][0] == -0.5)
+    assert np.isnan(buf.next_observations["obs"][0]).all()  # what the NaN diagnosis reads (jobs._finite_observations)
+
+
 def test_a_failed_attempt_is_kept_until_a_later_one_fails_or_finishes(tmp_path):
     import dataclasses
 
