@@ -183,6 +183,23 @@ def leftovers(root: Path, failed_too: bool = True) -> list[Path]:
     return sorted(found)
 
 
+def unjudged(root: Path) -> list[Path]:
+    """Unfinished `.partial-*` run folders under `root` that `leftovers` leaves because this machine
+    cannot tell their process ended: no owner record (an older version made it), or another host's."""
+    found: list[Path] = []
+    for dirpath, dirnames, _ in os.walk(root) if root.is_dir() else ():
+        for d in list(dirnames):
+            if d.startswith(".") or _PARTIAL_NAME.search(d):
+                dirnames.remove(d)
+            p = Path(dirpath) / d
+            if d.startswith(".") or not _PARTIAL_NAME.search(d) or "partial-replaced-" in d or _status(p) == "failed":
+                continue
+            owner = small_json(p / OWNER_FILE)
+            if not isinstance(owner, dict) or owner.get("host") != socket.gethostname():
+                found.append(p)
+    return sorted(found)
+
+
 def failed_attempts(runs: Path, name: str, keep: Path | None = None) -> list[Path]:
     """The failed attempts at run `name` kept in `runs` (`<name>.partial-*`, status "failed"), but `keep`.
 

@@ -90,6 +90,8 @@ def test_only_folders_of_ended_owners_and_stale_temp_files_are_leftovers(tmp_pat
         proc = run_cli("clean", str(tmp_path), "--keep-failed")
         assert proc.returncode == 0, proc.stderr
         assert f"removed {len(gone)} leftover(s)" in proc.stderr
+        # what it keeps because it cannot tell, it says (another host's, no owner record, a FIFO for one)
+        assert "kept 3 unfinished run folder(s) whose process this machine cannot tell has ended" in proc.stderr
         assert not any(p.exists() for p in gone)
         assert {p.name for p in tmp_path.iterdir()} == {p.name for p in (
             live, other_host, ownerless, failed, failed_ended, setup_young, tmp_young, sleepers, fifo, *foreign)} - {".index.abcdefgh.tmp",
@@ -152,3 +154,18 @@ def test_clean_names_what_it_could_not_remove_and_exits_1(tmp_path):
         assert stuck.exists() and not dead.exists()
     finally:
         undo()
+
+
+def test_report_says_a_killed_runs_folder_is_not_training_any_more(tmp_path):
+    from multipolar_cli.report.runs import load_runs
+    from tests.report_helpers import write_run
+
+    write_run(tmp_path, "done", [(100, 0, 1.0, 10)], trained_steps=100)
+    for name, pid in (("killed.partial-00000001", dead_pid()), ("live.partial-00000002", os.getpid())):
+        d = owned(tmp_path / name, pid=pid)
+        (d / "status.json").write_text(json.dumps({"status": "running"}))
+    skipped = []
+    load_runs(tmp_path, skipped)
+    assert {Path(s.path).name: s.reason for s in skipped} == {
+        "killed.partial-00000001": "unfinished (its process ended: `multipolar clean` removes it)",
+        "live.partial-00000002": "unfinished (status running)"}

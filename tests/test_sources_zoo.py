@@ -245,6 +245,11 @@ def test_metadata_failing_validation_is_refused(tmp_path, rng):
     rewrite(path, mutate_meta=lambda m: m.update(algorithm="ppo", surprise=1))
     with pytest.raises(UserError, match="metadata fails validation"):
         load_source(path)
+    # shown in tables, histograms and model cards: a finite 1.7e308 or markdown in an env id is refused
+    for change, field in (({"final_return": 1.7e308}, "final_return"), ({"env_id": "x|<b>y</b>"}, "env_id")):
+        rewrite(path, mutate_meta=lambda m, c=change: m.update(c, surprise=None) or m.pop("surprise"))
+        with pytest.raises(UserError, match=f"metadata fails validation: {field}"):
+            load_source(path)
 
 
 def test_tampered_weights_fail_the_content_hash(tmp_path, rng):

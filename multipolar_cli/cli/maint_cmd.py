@@ -23,7 +23,7 @@ def clean(
     Example: multipolar clean runs zoo --dry-run
     """
     from multipolar_cli.errors import UserError
-    from multipolar_cli.fileio import leftovers, remove
+    from multipolar_cli.fileio import leftovers, remove, unjudged
 
     for f in folders:
         if not f.is_dir():
@@ -39,6 +39,11 @@ def clean(
         why = "" if os.access(p.parent, os.W_OK) else f" (no permission to change {p.parent})"
         err.print(f"could not remove {p}{why}", highlight=False)
     err.print(f"removed {len(found) - len(kept)} leftover(s)", highlight=False)
+    others = [p for f in folders for p in unjudged(f)]
+    if others:
+        err.print(f"kept {len(others)} unfinished run folder(s) whose process this machine cannot tell has ended "
+                  f"(another host's, or without an owner record), e.g. {others[0]}: remove them by hand once "
+                  "nothing writes them", highlight=False, soft_wrap=True)
     if kept:
         raise typer.Exit(1)
 

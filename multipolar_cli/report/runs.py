@@ -22,7 +22,7 @@ import numpy as np
 from safetensors import SafetensorError, safe_open
 
 from multipolar_cli.errors import UserError, described
-from multipolar_cli.fileio import load_json, small_json
+from multipolar_cli.fileio import load_json, owner_gone, small_json
 
 # = multipolar_cli.envs.DEFAULT_PHYSICS, not imported from there: that would import gymnasium
 DEFAULT_PHYSICS = "correct"
@@ -195,6 +195,8 @@ def _unfinished(path: str) -> Skipped:
     """A `<name>.partial-*` folder: a run still training, or one that failed (its status says which)."""
     status = small_json(Path(path) / "status.json")
     status = status.get("status") if isinstance(status, dict) else None
+    if status == "running" and owner_gone(Path(path)):  # killed: nothing is training it any more
+        return Skipped(path, "unfinished (its process ended: `multipolar clean` removes it)")
     return Skipped(path, f"unfinished (status {status})" if isinstance(status, str) else "unfinished")
 
 

@@ -104,7 +104,7 @@ class SourceMeta(BaseModel):
     format_version: Literal[2] = FORMAT_VERSION
     id: str = Field(pattern=ID_PATTERN)
     family: str
-    env_id: str
+    env_id: str = Field(pattern=r"^[\w./:-]{1,200}$")  # gymnasium's id characters: it is shown and put in model cards
     instance: InstanceRef
     # how it was made: trained by this tool (ppo, sac), imported from Stable-Baselines3 (any of its
     # algorithms), or "handmade", a controller written as an MLP
@@ -112,7 +112,9 @@ class SourceMeta(BaseModel):
     hyperparameters: dict[str, Any]
     seed: int
     timesteps: int = Field(ge=0)  # training steps (0 for a hand-made controller)
-    final_return: float | None  # mean of the last 100 training episodes (paper, Figure 4); None if none ended
+    # mean of the last 100 training episodes (paper, Figure 4); None if none ended. Bounded: 1.7e308 is a
+    # finite float that no table or histogram can show
+    final_return: float | None = Field(ge=-1e15, le=1e15)
     n_train_episodes: int = Field(ge=0)
     architecture: Architecture
     obs_norm: ObsNorm
