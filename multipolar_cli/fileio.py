@@ -212,7 +212,7 @@ def failed_attempts(runs: Path, name: str, keep: Path | None = None) -> list[Pat
         return found
     for d in entries:
         p = runs / d
-        if (d.startswith(f"{name}.partial-") and re.fullmatch(r"\.partial-[0-9a-f]{8}", d[len(name):])
+        if (d.startswith(name) and _PARTIAL_NAME.fullmatch(d[len(name):]) and "partial-replaced-" not in d
                 and p != keep and _status(p) == "failed"):
             found.append(p)
     return sorted(found)

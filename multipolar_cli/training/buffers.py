@@ -30,6 +30,21 @@ class SourcesRolloutBuffer(_SharedToTorch, DictRolloutBuffer):
     """PPO's DictRolloutBuffer, its minibatch tensors sharing the gathered arrays."""
 
 
+class _PerKey:
+    """A replay buffer's {key: array} as views of its joint array `joint`; what SB3's __init__ assigns
+    (its own per-key arrays: np.zeros never written, so never memory) is dropped."""
+
+    def __init__(self, joint: str):
+        self.joint = joint
+
+    def __get__(self, buffer: Any, owner: type | None = None) -> Any:
+        joint = getattr(buffer, self.joint, None) if buffer is not None else None
+        return {} if joint is None else buffer.per_key(joint)  # ({} while SB3's __init__ runs)
+
+    def __set__(self, buffer: Any, value: Any) -> None:
+        pass
+
+
 class SourcesReplayBuffer(_SharedToTorch, DictReplayBuffer):
     """SAC's DictReplayBuffer with a transition's s_t and A_t side by side in one row, its sampled
     tensors sharing the gathered arrays.
@@ -50,32 +65,17 @@ class SourcesReplayBuffer(_SharedToTorch, DictReplayBuffer):
             self._keys.append((key, slice(start, start + width), tuple(space.shape), np.dtype(space.dtype)))
             start += width
         # one dtype holds every key's values exactly (float32 sources beside float32 or float64 states)
-        self._dtype = np.result_type(*(space.dtype for space in observation_space.spaces.values()))
-        self.joint_observations = np.zeros((self.buffer_size, self.n_envs, start), dtype=self._dtype)
-        self.joint_next_observations = np.zeros((self.buffer_size, self.n_envs, start), dtype=self._dtype)
+        dtype = np.result_type(*(space.dtype for space in observation_space.spaces.values()))
+        self.joint_observations = np.zeros((self.buffer_size, self.n_envs, start), dtype=dtype)
+        self.joint_next_observations = np.zeros((self.buffer_size, self.n_envs, start), dtype=dtype)
 
-    # SB3's per-key arrays are views of the joint ones (for readers such as the NaN diagnosis); the arrays
-    # SB3's __init__ assigns are dropped (np.zeros never written: never memory)
-    @property
-    def observations(self) -> dict[str, np.ndarray]:  # type: ignore[override]
-        return self._views(getattr(self, "joint_observations", None))
+    # SB3's per-key arrays, as views of the joint ones (for readers such as the NaN diagnosis)
+    observations = _PerKey("joint_observations")  # type: ignore[assignment]
+    next_observations = _PerKey("joint_next_observations")  # type: ignore[assignment]
 
-    @observations.setter
-    def observations(self, value: Any) -> None:
-        pass
-
-    @property
-    def next_observations(self) -> dict[str, np.ndarray]:  # type: ignore[override]
-        return self._views(getattr(self, "joint_next_observations", None))
-
-    @next_observations.setter
-    def next_observations(self, value: Any) -> None:
-        pass
-
-    def _views(self, joint: np.ndarray | None) -> dict[str, np.ndarray]:
-        if joint is None:  # (during SB3's __init__)
-            return {}
-        return {key: joint[..., cols].reshape(*joint.shape[:2], *shape) for key, cols, shape, _ in self._keys}
+    def per_key(self, joint: np.ndarray) -> dict[str, np.ndarray]:
+        """(..., width) joint rows -> {key: (..., *shape)} views."""
+        return {key: joint[..., cols].reshape(*joint.shape[:-1], *shape) for key, cols, shape, _ in self._keys}
 
     def add(self, obs: dict[str, np.ndarray], next_obs: dict[str, np.ndarray], action: np.ndarray,
             reward: np.ndarray, done: np.ndarray, infos: list[dict[str, Any]]) -> None:
@@ -108,5 +108,5 @@ class SourcesReplayBuffer(_SharedToTorch, DictReplayBuffer):
 
     def _split(self, rows: np.ndarray) -> dict[str, np.ndarray]:
         """(B, width) gathered rows -> {key: (B, *shape)}, each a fresh contiguous array of its own dtype."""
-        return {key: np.ascontiguousarray(rows[:, cols].reshape(len(rows), *shape), dtype=dtype)
-                for key, cols, shape, dtype in self._keys}
+        return {key: np.ascontiguousarray(v, dtype=dtype)
+                for (key, v), (_, _, _, dtype) in zip(self.per_key(rows).items(), self._keys)}

@@ -223,10 +223,14 @@ def _interrupt(pool: ProcessPoolExecutor, grace: float = 30.0) -> None:
 STOPS_EVERY_RUN = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.ENAMETOOLONG})
 
 
-def _stopped(e: OSError, left: int) -> UserError:
-    where = f": {e.filename}" if e.filename else ""
-    return UserError(f"{e.strerror or e}{where} ({left} run(s) not finished: rerun the same command to resume "
-                     "once this is mended)")
+def _failure(label: str, e: Exception, outcomes: list[Outcome | None]) -> Outcome:
+    """A job's exception as its outcome; one that fails every run after it (STOPS_EVERY_RUN) is raised
+    instead, as one line saying how many runs are not finished."""
+    if isinstance(e, OSError) and e.errno in STOPS_EVERY_RUN:
+        where = f": {e.filename}" if e.filename else ""
+        raise UserError(f"{e.strerror or e}{where} ({sum(o is None for o in outcomes)} run(s) not finished: rerun "
+                        "the same command to resume once this is mended)") from None
+    return Outcome(label, False, error=str(e) if isinstance(e, UserError) else f"{type(e).__name__}: {e}")
 
 
 POOL_RESTARTS = 2  # times a run may be in flight when its pool breaks and still be retried (as Ray's)
@@ -249,14 +253,8 @@ def _pool_round(ctx: Any, q: Any, threads: int, workers: int, jobs: Sequence[Any
             except BrokenProcessPool:
                 broken = True
                 continue
-            except UserError as e:
-                outcomes[i] = Outcome(jobs[i].label, False, error=str(e))
-            except OSError as e:
-                if e.errno in STOPS_EVERY_RUN:  # the others are stopped below, their folders removed
-                    raise _stopped(e, sum(o is None for o in outcomes)) from None
-                outcomes[i] = Outcome(jobs[i].label, False, error=f"{type(e).__name__}: {e}")
-            except Exception as e:  # noqa: BLE001
-                outcomes[i] = Outcome(jobs[i].label, False, error=f"{type(e).__name__}: {e}")
+            except Exception as e:  # noqa: BLE001 - (a stop of every run is raised: the others are stopped below)
+                outcomes[i] = _failure(jobs[i].label, e, outcomes)
             view.finished(i, outcomes[i])
         pool.shutdown()
     except BaseException:
@@ -302,16 +300,10 @@ def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: C
             for i, job in enumerate(jobs):
                 try:
                     outcomes[i] = Outcome(job.label, True, execute(job, lambda s, r, i=i: update(i, s, r)))
-                except UserError as e:
-                    outcomes[i] = Outcome(job.label, False, error=str(e))
-                except OSError as e:
-                    if e.errno in STOPS_EVERY_RUN:
-                        raise _stopped(e, sum(o is None for o in outcomes)) from None
-                    outcomes[i] = Outcome(job.label, False, error=f"{type(e).__name__}: {e}")
-                    console.print(traceback.format_exc(), style="dim")
                 except Exception as e:  # noqa: BLE001 - one failing run must not stop a sweep
-                    outcomes[i] = Outcome(job.label, False, error=f"{type(e).__name__}: {e}")
-                    console.print(traceback.format_exc(), style="dim")
+                    outcomes[i] = _failure(job.label, e, outcomes)
+                    if not isinstance(e, UserError):
+                        console.print(traceback.format_exc(), style="dim")
                 view.finished(i, outcomes[i])
         else:
             for var in THREAD_VARS:  # children read these when their BLAS loads, before our initializer
