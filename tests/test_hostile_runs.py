@@ -98,6 +98,9 @@ DAMAGE = {
                               "episode timesteps negative, NaN or out of order"),
     "csv-timesteps-out-of-order": (lambda d: (_csv_only(d, ["500,0,1.0,10", "50,0,2.0,10"]), _status(d, episodes=2)),
                                    "episode timesteps negative, NaN or out of order"),
+    # finite, but a mean over two of them overflows (numpy's RuntimeWarning amid the table, inf in a CI)
+    "csv-return-huge": (lambda d: _csv_only(d, ["100,0,1e308,10"]), "episode returns beyond ±1e15"),
+    "csv-return-huge-negative": (lambda d: _csv_only(d, ["100,0,-1.7e308,10"]), "episode returns beyond ±1e15"),
 }
 
 
@@ -113,7 +116,7 @@ def _runs(root: Path, damage: str) -> Path:
 
 
 def _skip_line(stderr: str, bad: Path, reason: str) -> None:
-    assert "Traceback" not in stderr, stderr[-2000:]
+    assert "Traceback" not in stderr and "Warning" not in stderr, stderr[-2000:]
     (line,) = [s for s in stderr.splitlines() if s.startswith("warning: skipped")]
     assert line.startswith(f"warning: skipped 1 run folder(s): {reason}, e.g. {bad}"), line
     assert len(line) < 400, line  # no value dumped whole

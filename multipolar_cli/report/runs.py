@@ -14,6 +14,7 @@ import io
 import math
 import os
 import stat
+from array import array
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -259,7 +260,14 @@ def _read_run(run_dir: str, files: frozenset[str] | set[str] | None = None) -> R
         raise _Skip("episodes end after the trained steps", scored)
     if not math.isfinite(run.returns.sum()):  # a NaN or inf anywhere makes the sum one (one pass, no temporary)
         raise _Skip("non-finite episode returns", scored)
+    if run.returns.size and max(run.returns.max(), -run.returns.min()) > MAX_ABS_RETURN:
+        raise _Skip("episode returns beyond ±1e15", scored)
     return run
+
+
+# bound on an episode's return, as on a zoo source's final_return: 1e308 is finite, but the means and
+# bootstrap sums over it overflow (a numpy warning in the middle of the table, inf in a CI)
+MAX_ABS_RETURN = 1e15
 
 
 def _read_small(path: str) -> bytes:
@@ -379,23 +387,30 @@ def read_episodes(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """(timesteps, returns) from an episodes.csv; an empty file has no episodes.
 
     Strict, so that a cut file is not taken for a whole one: every row has every column, and the
-    file ends with a newline (a row cut short does not).
+    file ends with a newline (a row cut short does not). Read row by row into two float arrays: a
+    file may have up to 4 GiB (MAX_RUN_FILE_BYTES), which as text and lists of strings would take
+    tens of GiB.
     """
-    text = Path(path).read_text(encoding="utf-8")
-    if not text:
-        return np.zeros(0), np.zeros(0)
-    if not text.endswith("\n"):
-        raise ValueError("it ends inside a row (cut short?)")
-    try:
-        rows = list(csv.reader(io.StringIO(text)))
-    except csv.Error as e:  # e.g. a field over the csv module's limit: no episode row is that long
-        raise ValueError(str(e)) from None
-    header = rows[0]
-    ti, ri = header.index("timestep"), header.index("return")
-    if any(len(row) != len(header) for row in rows[1:]):
-        raise ValueError(f"a row without all {len(header)} columns")
-    return (np.asarray([row[ti] for row in rows[1:]], dtype=np.float64),
-            np.asarray([row[ri] for row in rows[1:]], dtype=np.float64))
+    with open(path, encoding="utf-8", newline="") as f:
+        if f.seek(0, io.SEEK_END) == 0:
+            return np.zeros(0), np.zeros(0)
+        f.buffer.seek(-1, io.SEEK_END)
+        if f.buffer.read(1) != b"\n":
+            raise ValueError("it ends inside a row (cut short?)")
+        f.seek(0)
+        rows = csv.reader(f)
+        try:
+            header = next(rows)
+            ti, ri = header.index("timestep"), header.index("return")
+            columns = (array("d"), array("d"))
+            for row in rows:
+                if len(row) != len(header):
+                    raise ValueError(f"a row without all {len(header)} columns")
+                columns[0].append(float(row[ti]))
+                columns[1].append(float(row[ri]))
+        except csv.Error as e:  # e.g. a field over the csv module's limit: no episode row is that long
+            raise ValueError(str(e)) from None
+    return np.frombuffer(columns[0], np.float64), np.frombuffer(columns[1], np.float64)
 
 
 def _csv_rows(path: str) -> int:
