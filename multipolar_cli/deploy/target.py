@@ -242,6 +242,9 @@ def _check_meta(meta: dict[str, Any], path: Path, zoo: str | Path | None) -> Non
         raise UserError(f"{path}: malformed metadata, nested more than {MAX_META_DEPTH} levels deep")
     for field in ("env", "method"):
         text(field, meta.get(field))
+    for field in ("name", "env_id"):  # `export` prints them and writes them into the graph's metadata
+        if field in meta:
+            text(field, meta[field])
     if meta["method"] not in ALL_METHODS:
         raise UserError(f"{path}: malformed metadata, unknown method {meta['method'][:64]!r}")
     if not isinstance(meta.get("hyperparameters"), dict):  # its values are checked by `resolve`
@@ -319,6 +322,12 @@ def _build(meta: dict[str, Any], tensors: dict[str, th.Tensor], zoo: str | Path 
     if (mean is None) != (var is None) or mean is not None and not (
             mean.shape == var.shape == obs_space.shape and bool((var >= 0).all())):
         raise ValueError("obs_norm.mean and obs_norm.var are not the observation's statistics")
+    # a tampered net_arch within training's bounds ([4096] * 16) took 99 s to build before load_state_dict
+    # refused it: the file must hold at least the weights of one MLP of that shape
+    sizes = [int(np.prod(obs_space.shape)), *cfg.net_arch]
+    implied, held = sum(a * b for a, b in zip(sizes, sizes[1:])), sum(t.numel() for t in tensors.values())
+    if implied > held:
+        raise ValueError(f"its net_arch {list(cfg.net_arch)[:8]} needs {implied:,} weights, the file holds {held:,}")
     if method != "mlp":
         sources = rebuild(meta["sources"], Zoo(zoo if zoo is not None else meta["zoo"]), family, trust_code)
         _check_controllers_act_as_recorded(sources, meta, label)
