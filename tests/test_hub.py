@@ -8,6 +8,7 @@ import pickle
 import re
 import socket
 from pathlib import Path
+from urllib.parse import unquote
 
 import numpy as np
 import pytest
@@ -280,6 +281,21 @@ def test_snapshot_fetches_only_matching_files_at_a_pinned_commit(hub, inproc, zo
     assert zoo_bytes(folder) == {"cartpole-i0-s1.safetensors": zoo_files["cartpole-i0-s1"].read_bytes()}
     hub.tag(REPO, "v1", first)
     assert zoo_hub.snapshot(REPO, "v1", zoo_hub.ZOO_PATTERNS)[1] == first
+
+
+def test_fetch_takes_file_names_as_names_not_patterns(hub, inproc, zoo_files):
+    """A repo's `[a].zip` is that file: as a pattern it would match `a.zip` (or nothing)."""
+    zoo_hub.push(entries(list(zoo_files.values())[:1]), REPO)
+    hub.add_file(REPO, "[a].zip", b"the bracketed one")
+    hub.add_file(REPO, "a.zip", b"the plain one")
+    hub.add_file(REPO, "b*.zip", b"a star")
+    hub.add_file(REPO, "bb.zip", b"not wanted")
+    hub.clear_log()
+    folder, _ = zoo_hub.fetch(REPO, None, ["[a].zip", "b*.zip"])
+    assert (folder / "[a].zip").read_bytes() == b"the bracketed one"
+    assert (folder / "b*.zip").read_bytes() == b"a star"
+    fetched = sorted(unquote(Path(p).name) for p in hub.requests("GET") if "/resolve/" in p)
+    assert fetched == ["[a].zip", "b*.zip"]
 
 
 def test_list_files_online_and_from_the_cache(monkeypatch, hub, inproc, zoo_files):

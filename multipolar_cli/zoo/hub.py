@@ -111,6 +111,12 @@ def snapshot(repo_id: str, revision: str | None, patterns: Sequence[str]) -> tup
     return folder, commit
 
 
+def fetch(repo_id: str, revision: str | None, names: Sequence[str]) -> tuple[Path, str]:
+    """`snapshot` of exactly the files `names` (repo paths, not patterns: a repo's `[a].zip` is that file,
+    not `a.zip`)."""
+    return snapshot(repo_id, revision, [glob.escape(n) for n in names])
+
+
 def pull(repo_id: str, revision: str | None, zoo_dir: Path, overwrite: bool = False) -> tuple[list[Path], str]:
     """Import every zoo entry of a Hub repo (at `revision`, default main) into `zoo_dir`: only
     `*.safetensors` files are fetched, each fully checked, and none is written unless all pass.

@@ -185,7 +185,7 @@ def _resolve_hf(ref: str, zoo: Zoo, family: Any) -> list[Source]:
         wanted = [f"{entry_id}.safetensors"] if entry_id else zoo_files
         if entry_id and wanted[0] not in zoo_files:
             raise UserError(f"{ref}: no entry {entry_id} in {repo} (it holds {', '.join(f[:-12] for f in zoo_files)})")
-        folder, commit = hub.snapshot(repo, commit, wanted)
+        folder, commit = hub.fetch(repo, commit, wanted)
         out = []
         for f in wanted:
             e = load_source(folder / f)
@@ -203,7 +203,7 @@ def _resolve_hf(ref: str, zoo: Zoo, family: Any) -> list[Source]:
     # an SB3 repo: the model zip (read without unpickling) and, if present, its VecNormalize
     # statistics (read by an allow-list unpickler); nothing else
     norm = [n for n in VECNORMALIZE_NAMES if n in files][:1]
-    folder, commit = hub.snapshot(repo, commit, [zips[0], *norm])
+    folder, commit = hub.fetch(repo, commit, [zips[0], *norm])
     src = _resolve_sb3(ref, folder / zips[0], family, vecnormalize=folder / norm[0] if norm else None)
     return [Source(ref=ref, pinned=f"hf:{repo}/{Path(zips[0]).stem}@{commit}", kind="hf", meta=src.meta,
                    actor=src.actor, provenance={**src.provenance, "repo": repo, "commit": commit})]
