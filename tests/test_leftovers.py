@@ -108,6 +108,11 @@ def test_an_owned_folder_appears_with_its_owner_or_not_at_all(tmp_path):
     assert json.loads((folder / OWNER_FILE).read_text())["pid"] == os.getpid()
     assert [p.name for p in folder.parent.iterdir()] == [folder.name]  # no set-up folder left beside it
     assert leftovers(folder.parent) == []
+    mask = os.umask(0o027)
+    try:  # the user's umask, as for the files in it (not mkdtemp's 0700)
+        assert (make_owned_dir(tmp_path / "runs" / "s").stat().st_mode & 0o777) == 0o750
+    finally:
+        os.umask(mask)
 
 
 def test_upgrade_and_clean_pass_over_fifos_under_our_file_names(tmp_path):
