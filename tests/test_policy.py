@@ -178,10 +178,12 @@ def test_sources_buffers_train_bitwise_like_sb3s(rng, monkeypatch, family_name, 
         assert (model.get_vec_normalize_env() is not None) == overrides.get("normalize_obs", False)
         return weights, type(model.rollout_buffer if cfg.algorithm == "ppo" else model.replay_buffer)
 
+    from multipolar_cli.training.buffers import SourcesReplayBuffer, SourcesRolloutBuffer
+
     ours, ours_cls = trained()
-    assert ours_cls in (training.SourcesRolloutBuffer, training.SourcesReplayBuffer)
+    assert ours_cls in (SourcesRolloutBuffer, SourcesReplayBuffer)
     monkeypatch.setattr(training, "SourcesRolloutBuffer", DictRolloutBuffer)
-    monkeypatch.setattr(training, "SourcesReplayBuffer", DictReplayBuffer)
+    monkeypatch.setattr(training, "replay_buffer_class", lambda space: DictReplayBuffer)
     reference, ref_cls = trained()
     assert ref_cls in (DictRolloutBuffer, DictReplayBuffer)
     assert th.equal(ours, reference)
@@ -232,6 +234,19 @@ def test_the_joint_replay_buffer_shows_each_key_as_sb3s_does():
     assert np.isnan(buf.next_observations["obs"][0]).all()  # what the NaN diagnosis reads (jobs._finite_observations)
 
 
+def test_the_joint_replay_buffer_only_where_one_dtype_holds_every_key_exactly():
+    from gymnasium import spaces
+    from stable_baselines3.common.buffers import DictReplayBuffer
+
+    from multipolar_cli.training.buffers import SourcesReplayBuffer, replay_buffer_class
+
+    sources = spaces.Box(-1, 1, (2, 2), np.float32)
+    for dtype, expected in ((np.float32, SourcesReplayBuffer), (np.float64, DictReplayBuffer),
+                            (np.int64, DictReplayBuffer)):  # int64 in float64 rounds past 2**53
+        space = spaces.Dict({"obs": spaces.Box(-10, 10, (3,), dtype), "sources": sources})
+        assert replay_buffer_class(space) is expected
+
+
 def test_a_failed_attempt_is_kept_until_a_later_one_fails_or_finishes(tmp_path):
     import dataclasses
 
@@ -262,6 +277,35 @@ def test_a_failed_attempt_is_kept_until_a_later_one_fails_or_finishes(tmp_path):
     training.run_transfer(job, lambda steps, mean_return: None)
     assert (tmp_path / job.name / "status.json").is_file() and attempts(job.name) == []
     assert len(attempts(other.name)) == 1
+
+
+def test_a_run_whose_failure_cannot_be_written_leaves_no_folder(tmp_path, monkeypatch):
+    """The disk fills while a run trains: its status cannot say "failed" either, and a folder whose
+    status says "running" with its process gone would wait for `clean`. It is removed at once."""
+    import errno
+
+    from multipolar_cli.training import jobs as training
+    from multipolar_cli.training.config import resolve
+    from multipolar_cli.envs import get_family
+    from multipolar_cli.envs.instances import read
+    from multipolar_cli.zoo.store import Zoo, shipped_zoo
+
+    family = get_family("cartpole")
+    target = read(shipped_zoo() / "instances" / "cartpole.json").get(8)
+    cfg = resolve(family, {"n_envs": 2, "n_steps": 32, "batch_size": 64}, 64)
+    job = training.make_transfer_job(family, target, "mlp", 1, cfg, [], Zoo(), tmp_path)
+    real = training.atomic_write_json
+
+    def full_after_start(path, data):  # the OS's answer on a full disk, to every write after "running"
+        if Path(path).name == "config.json" or data.get("status") == "running":
+            return real(path, data)
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(training, "atomic_write_json", full_after_start)
+    monkeypatch.setattr(training, "write_episodes", lambda work, *a: full_after_start(work / "episodes.csv", {}))
+    with pytest.raises(OSError, match="No space left"):
+        training.run_transfer(job, lambda steps, mean_return: None)
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_a_damaged_finished_run_is_trained_again_not_kept(tmp_path):

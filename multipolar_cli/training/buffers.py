@@ -45,6 +45,14 @@ class _PerKey:
         pass
 
 
+def replay_buffer_class(observation_space: spaces.Dict) -> type[DictReplayBuffer]:
+    """`SourcesReplayBuffer` where every key has one dtype (the float32 states and sources of every
+    shipped env); SB3's own otherwise, as one joint dtype would round an int64 state in float64 or
+    double float32 sources' memory beside float64 states."""
+    same = len({np.dtype(space.dtype) for space in observation_space.spaces.values()}) == 1
+    return SourcesReplayBuffer if same else DictReplayBuffer
+
+
 class SourcesReplayBuffer(_SharedToTorch, DictReplayBuffer):
     """SAC's DictReplayBuffer with a transition's s_t and A_t side by side in one row, its sampled
     tensors sharing the gathered arrays.
@@ -64,8 +72,7 @@ class SourcesReplayBuffer(_SharedToTorch, DictReplayBuffer):
             width = int(np.prod(space.shape))
             self._keys.append((key, slice(start, start + width), tuple(space.shape), np.dtype(space.dtype)))
             start += width
-        # one dtype holds every key's values exactly (float32 sources beside float32 or float64 states)
-        dtype = np.result_type(*(space.dtype for space in observation_space.spaces.values()))
+        dtype = np.result_type(*(space.dtype for space in observation_space.spaces.values()))  # one (`replay_buffer_class`)
         self.joint_observations = np.zeros((self.buffer_size, self.n_envs, start), dtype=dtype)
         self.joint_next_observations = np.zeros((self.buffer_size, self.n_envs, start), dtype=dtype)
 

@@ -31,7 +31,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 from torch import nn
 
 from multipolar_cli import __version__
-from multipolar_cli.training.buffers import SourcesReplayBuffer, SourcesRolloutBuffer
+from multipolar_cli.training.buffers import SourcesRolloutBuffer, replay_buffer_class
 from multipolar_cli.training.callbacks import (Diverged, EpisodeLog, FiniteWeights, Progress, ProgressFn, Snapshots,
                                                nonfinite_parameters)
 from multipolar_cli.training.config import ACTIVATIONS, TrainConfig, resolve
@@ -88,7 +88,7 @@ def build_model(cfg: TrainConfig, venv: VecEnv, seed: int, method: str = "mlp") 
         policy = transfer_policy
         policy_kwargs["method"] = method
         buffers = {"rollout_buffer_class": SourcesRolloutBuffer} if algo is PPO else \
-            {"replay_buffer_class": SourcesReplayBuffer}
+            {"replay_buffer_class": replay_buffer_class(venv.observation_space)}
     model = algo(policy, venv, seed=seed, policy_kwargs=policy_kwargs, device="cpu", verbose=0, **buffers,
                  **cfg.sb3_kwargs())
     # SB3's default logger creates an empty $TMPDIR/SB3-<time> folder on every learn(); we log nothing
@@ -451,6 +451,9 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
         shutil.rmtree(work, ignore_errors=True)
         raise
     except BaseException:
+        status = small_json(work / "status.json")
+        if not (isinstance(status, dict) and status.get("status") == "failed"):
+            shutil.rmtree(work, ignore_errors=True)  # its failure could not be written (a full disk): no record
         remove(failed_attempts(Path(job.runs), job.name, keep=work))  # the newest failure is the one to read
         raise
     kept = not install_run(work, final_dir, job.overwrite)
@@ -572,7 +575,8 @@ RUN_KEYS = ("name", "env", "method", "k", "seed")
 
 # The generation of the numbers this code computes for a transfer run: bumped whenever a change alters
 # a run's results bit for bit (2: the acting form of Eq. 2 and of SAC's pre-squash clip, SAC's one-op
-# rescaling, sigmoid-form tanh in large source banks). Runs of different generations are not one experiment; `report` says so.
+# rescaling, sigmoid-form tanh in large source banks).
+# Runs of different generations are not one experiment; `report` says so.
 # Plain `mlp` runs touch none of it and stay generation 1.
 NUMERICS = 2
 
