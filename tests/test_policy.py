@@ -234,6 +234,37 @@ def test_the_joint_replay_buffer_shows_each_key_as_sb3s_does():
     assert np.isnan(buf.next_observations["obs"][0]).all()  # what the NaN diagnosis reads (jobs._finite_observations)
 
 
+def test_the_rollout_buffer_gives_a_t_in_d_k_memory_with_sb3s_values():
+    """Eq. 2's training form sums over K innermost: PPO's minibatches bring A_t so, at no copy."""
+    from gymnasium import spaces
+    from stable_baselines3.common.buffers import DictRolloutBuffer
+
+    from multipolar_cli.training.buffers import SourcesRolloutBuffer
+
+    space = spaces.Dict({"obs": spaces.Box(-np.inf, np.inf, (3,), np.float32),
+                         "sources": spaces.Box(-1, 1, (5, 2), np.float32)})
+    act = spaces.Box(-1, 1, (2,), np.float32)
+    rng = np.random.default_rng(0)
+    ours, theirs = (cls(4, space, act, device="cpu", n_envs=3) for cls in (SourcesRolloutBuffer, DictRolloutBuffer))
+    for _ in range(4):
+        obs = {"obs": rng.normal(size=(3, 3)).astype(np.float32),
+               "sources": rng.uniform(-1, 1, (3, 5, 2)).astype(np.float32)}
+        step = (rng.normal(size=(3, 2)).astype(np.float32), rng.normal(size=3), np.zeros(3),
+                th.as_tensor(rng.normal(size=(3, 1))), th.as_tensor(rng.normal(size=3)))
+        for buf in (ours, theirs):
+            buf.add(obs, *step)
+    for buf in (ours, theirs):
+        buf.compute_returns_and_advantage(th.zeros(3, 1), np.zeros(3))
+    np.random.seed(1)
+    mine = list(ours.get(4))
+    np.random.seed(1)
+    for a, b in zip(mine, theirs.get(4)):
+        assert a.observations["sources"].shape == (4, 5, 2) and a.observations["sources"].transpose(1, 2).is_contiguous()
+        for key in ("obs", "sources"):
+            assert th.equal(a.observations[key], b.observations[key])
+        assert th.equal(a.advantages, b.advantages) and th.equal(a.actions, b.actions)
+
+
 def test_the_joint_replay_buffer_only_where_one_dtype_holds_every_key_exactly():
     from gymnasium import spaces
     from stable_baselines3.common.buffers import DictReplayBuffer

@@ -14,7 +14,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import DictReplayBuffer, DictRolloutBuffer
-from stable_baselines3.common.type_aliases import DictReplayBufferSamples
+from stable_baselines3.common.type_aliases import DictReplayBufferSamples, DictRolloutBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
 
@@ -27,7 +27,40 @@ class _SharedToTorch:
 
 
 class SourcesRolloutBuffer(_SharedToTorch, DictRolloutBuffer):
-    """PPO's DictRolloutBuffer, its minibatch tensors sharing the gathered arrays."""
+    """PPO's DictRolloutBuffer, its minibatch tensors sharing the gathered arrays, and A_t kept in
+    (D, K) memory order under its (K, D) shape.
+
+    Eq. 2's training form sums over the sources (`MultipolarHead.aggregate`). Over (N, K, D) memory,
+    D = 2 innermost, torch runs that sum and its backward in scalar loops: ~125 µs of a minibatch of
+    256 at K = 64. Over (N, D, K) memory, K innermost, they vectorise (~25 µs). A minibatch's A_t is
+    gathered here anyway, so it comes out (N, D, K)-contiguous at no cost; the head's transpose of it
+    is then a view, where transposing a (N, K, D) minibatch would be a copy of it.
+    """
+
+    def reset(self) -> None:
+        super().reset()
+        a = self.observations["sources"]  # (n_steps, n_envs, K, D), zeros: its (D, K) twin instead
+        self.observations["sources"] = np.zeros_like(a.swapaxes(-1, -2), order="C").swapaxes(-1, -2)
+
+    @staticmethod
+    def swap_and_flatten(arr: np.ndarray) -> np.ndarray:
+        """SB3's (n_steps, n_envs, ...) -> (n_envs * n_steps, ...), A_t staying in (D, K) memory order."""
+        if arr.ndim == 4 and arr.strides[-1] > arr.strides[-2]:
+            return DictRolloutBuffer.swap_and_flatten(arr.swapaxes(-1, -2)).swapaxes(-1, -2)
+        return DictRolloutBuffer.swap_and_flatten(arr)
+
+    def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> DictRolloutBufferSamples:
+        # SB3's, but A_t gathered from its (D, K) memory (a gather of the (K, D) view comes out C-ordered)
+        obs = {key: self.to_torch(o[batch_inds]) for key, o in self.observations.items() if key != "sources"}
+        obs["sources"] = self.to_torch(self.observations["sources"].swapaxes(-1, -2)[batch_inds]).transpose(1, 2)
+        return DictRolloutBufferSamples(
+            observations=obs,
+            actions=self.to_torch(self.actions[batch_inds].astype(np.float32, copy=False)),
+            old_values=self.to_torch(self.values[batch_inds].flatten()),
+            old_log_prob=self.to_torch(self.log_probs[batch_inds].flatten()),
+            advantages=self.to_torch(self.advantages[batch_inds].flatten()),
+            returns=self.to_torch(self.returns[batch_inds].flatten()),
+        )
 
 
 class _PerKey:
