@@ -109,8 +109,8 @@ def test_critic_does_not_see_source_actions(rng):
                             model.policy.get_distribution(flipped).distribution.logits)
 
 
-def small_transfer(rng, family_name, overrides):
-    """(cfg, train): a 128-step MULTIPOLAR run over 2 random sources; train() -> (model, weights),
+def small_transfer(rng, family_name, overrides, k=2):
+    """(cfg, train): a 128-step MULTIPOLAR run over k random sources; train() -> (model, weights),
     the same seed each call, built by `build_model` as `jobs` looks it up at that moment."""
     from multipolar_cli.envs import get_family
     from multipolar_cli.training import jobs as training
@@ -121,7 +121,7 @@ def small_transfer(rng, family_name, overrides):
     params = {p.name: (p.low + p.high) / 2 for p in family.params}
     output = "argmax" if family_name == "cartpole" else "clip"
     bank = SourceBank([random_actor(rng, obs_dim=family.make(params).observation_space.shape[0], d=2, output=output)
-                       for _ in range(2)])
+                       for _ in range(k)])
 
     def train():
         model = training.build_model(cfg, training.make_venv(family, params, cfg, seed=0, bank=bank), 0, "multipolar")
@@ -133,6 +133,7 @@ def small_transfer(rng, family_name, overrides):
 
 @pytest.mark.parametrize("family_name,overrides", [
     ("cartpole", {"n_envs": 2, "n_steps": 32, "batch_size": 32}),  # PPO
+    ("cartpole", {"n_envs": 2, "n_steps": 32, "batch_size": 32, "k": 16}),  # PPO, A_t in (D, K) memory
     ("lunarlander", {"learning_starts": 32, "batch_size": 32}),  # SAC
     ("lunarlander", {"learning_starts": 32, "batch_size": 32, "normalize_obs": True}),  # SAC under VecNormalize
 ])
@@ -140,7 +141,8 @@ def test_foreach_adam_trains_bitwise_like_sb3_default(rng, monkeypatch, family_n
     # our optimizer setting is a speed-up only: same seed, same weights as with SB3's default Adam
     from multipolar_cli.training import jobs as training
 
-    cfg, train = small_transfer(rng, family_name, overrides)
+    overrides = dict(overrides)
+    cfg, train = small_transfer(rng, family_name, overrides, overrides.pop("k", 2))
 
     def trained() -> tuple[th.Tensor, list]:
         model, weights = train()
@@ -234,21 +236,24 @@ def test_the_joint_replay_buffer_shows_each_key_as_sb3s_does():
     assert np.isnan(buf.next_observations["obs"][0]).all()  # what the NaN diagnosis reads (jobs._finite_observations)
 
 
-def test_the_rollout_buffer_gives_a_t_in_d_k_memory_with_sb3s_values():
-    """Eq. 2's training form sums over K innermost: PPO's minibatches bring A_t so, at no copy."""
+@pytest.mark.parametrize("k", [5, 16])
+def test_the_rollout_buffer_gives_a_t_in_d_k_memory_with_sb3s_values(k):
+    """From K = 16 on, Eq. 2's training form sums over K innermost: PPO's minibatches bring A_t so, at no copy."""
+    from multipolar_cli.training.heads import SUM_K_INNERMOST
+
     from gymnasium import spaces
     from stable_baselines3.common.buffers import DictRolloutBuffer
 
     from multipolar_cli.training.buffers import SourcesRolloutBuffer
 
     space = spaces.Dict({"obs": spaces.Box(-np.inf, np.inf, (3,), np.float32),
-                         "sources": spaces.Box(-1, 1, (5, 2), np.float32)})
+                         "sources": spaces.Box(-1, 1, (k, 2), np.float32)})
     act = spaces.Box(-1, 1, (2,), np.float32)
     rng = np.random.default_rng(0)
     ours, theirs = (cls(4, space, act, device="cpu", n_envs=3) for cls in (SourcesRolloutBuffer, DictRolloutBuffer))
     for _ in range(4):
         obs = {"obs": rng.normal(size=(3, 3)).astype(np.float32),
-               "sources": rng.uniform(-1, 1, (3, 5, 2)).astype(np.float32)}
+               "sources": rng.uniform(-1, 1, (3, k, 2)).astype(np.float32)}
         step = (rng.normal(size=(3, 2)).astype(np.float32), rng.normal(size=3), np.zeros(3),
                 th.as_tensor(rng.normal(size=(3, 1))), th.as_tensor(rng.normal(size=3)))
         for buf in (ours, theirs):
@@ -259,7 +264,8 @@ def test_the_rollout_buffer_gives_a_t_in_d_k_memory_with_sb3s_values():
     mine = list(ours.get(4))
     np.random.seed(1)
     for a, b in zip(mine, theirs.get(4)):
-        assert a.observations["sources"].shape == (4, 5, 2) and a.observations["sources"].transpose(1, 2).is_contiguous()
+        a_t = a.observations["sources"]
+        assert a_t.shape == (4, k, 2) and (a_t.transpose(1, 2) if k >= SUM_K_INNERMOST else a_t).is_contiguous()
         for key in ("obs", "sources"):
             assert th.equal(a.observations[key], b.observations[key])
         assert th.equal(a.advantages, b.advantages) and th.equal(a.actions, b.actions)

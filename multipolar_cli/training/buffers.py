@@ -17,6 +17,8 @@ from stable_baselines3.common.buffers import DictReplayBuffer, DictRolloutBuffer
 from stable_baselines3.common.type_aliases import DictReplayBufferSamples, DictRolloutBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
+from multipolar_cli.training.heads import SUM_K_INNERMOST
+
 
 class _SharedToTorch:
     device: th.device
@@ -27,20 +29,20 @@ class _SharedToTorch:
 
 
 class SourcesRolloutBuffer(_SharedToTorch, DictRolloutBuffer):
-    """PPO's DictRolloutBuffer, its minibatch tensors sharing the gathered arrays, and A_t kept in
-    (D, K) memory order under its (K, D) shape.
+    """PPO's DictRolloutBuffer, its minibatch tensors sharing the gathered arrays; from K =
+    SUM_K_INNERMOST sources on, A_t kept in (D, K) memory order under its (K, D) shape.
 
-    Eq. 2's training form sums over the sources (`MultipolarHead.aggregate`). Over (N, K, D) memory,
-    D = 2 innermost, torch runs that sum and its backward in scalar loops: ~125 µs of a minibatch of
-    256 at K = 64. Over (N, D, K) memory, K innermost, they vectorise (~25 µs). A minibatch's A_t is
-    gathered here anyway, so it comes out (N, D, K)-contiguous at no cost; the head's transpose of it
-    is then a view, where transposing a (N, K, D) minibatch would be a copy of it.
+    Eq. 2's training form then sums over K innermost (`MultipolarHead.aggregate`). A minibatch's
+    A_t is gathered here anyway, so it comes out (N, D, K)-contiguous at no cost, and the head's
+    transpose of it is a view, where transposing a (256, 64, 2) minibatch would cost a copy (26 µs,
+    what the form saves on one of its ops).
     """
 
     def reset(self) -> None:
         super().reset()
-        a = self.observations["sources"]  # (n_steps, n_envs, K, D), zeros: its (D, K) twin instead
-        self.observations["sources"] = np.zeros_like(a.swapaxes(-1, -2), order="C").swapaxes(-1, -2)
+        a = self.observations["sources"]  # (n_steps, n_envs, K, D) zeros
+        if a.shape[2] >= SUM_K_INNERMOST:  # their (D, K) twin instead
+            self.observations["sources"] = np.zeros_like(a.swapaxes(-1, -2), order="C").swapaxes(-1, -2)
 
     @staticmethod
     def swap_and_flatten(arr: np.ndarray) -> np.ndarray:
@@ -50,9 +52,12 @@ class SourcesRolloutBuffer(_SharedToTorch, DictRolloutBuffer):
         return DictRolloutBuffer.swap_and_flatten(arr)
 
     def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> DictRolloutBufferSamples:
-        # SB3's, but A_t gathered from its (D, K) memory (a gather of the (K, D) view comes out C-ordered)
+        # SB3's, but A_t gathered from its memory order (a gather of a (K, D) view comes out C-ordered)
         obs = {key: self.to_torch(o[batch_inds]) for key, o in self.observations.items() if key != "sources"}
-        obs["sources"] = self.to_torch(self.observations["sources"].swapaxes(-1, -2)[batch_inds]).transpose(1, 2)
+        a = self.observations["sources"]
+        dk = a.strides[-1] > a.strides[-2]
+        obs["sources"] = self.to_torch(a.swapaxes(-1, -2)[batch_inds]).transpose(1, 2) if dk else \
+            self.to_torch(a[batch_inds])
         return DictRolloutBufferSamples(
             observations=obs,
             actions=self.to_torch(self.actions[batch_inds].astype(np.float32, copy=False)),

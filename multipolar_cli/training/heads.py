@@ -35,6 +35,12 @@ def to_pre_tanh_(x: th.Tensor) -> th.Tensor:
     return th.atanh(x)
 
 
+# From this many sources on, Eq. 2's training form sums over K innermost (`MultipolarHead.aggregate`):
+# at batch 256 its forward and backward took 0.9x the (N, K, D) form's time at K = 16, 0.58x at 64,
+# 1.09-1.16x at K = 4-12 (2026-12-22)
+SUM_K_INNERMOST = 16
+
+
 def small_linear(n_in: int, n_out: int) -> nn.Linear:
     """A last layer with orthogonal init, gain 0.01 (SB3's action-net init): outputs start near 0."""
     layer = nn.Linear(n_in, n_out)
@@ -90,9 +96,13 @@ class MultipolarHead(TransferHead):
             self.aux_bias = nn.Parameter(th.zeros(action_dim))
 
     def aggregate(self, a: th.Tensor) -> th.Tensor:
-        # Eq. 2, summed over the sources with A_t and theta_agg as (N, D, K) and (D, K): with K innermost
-        # torch vectorises the product, the sum and their backward, where over (N, K, D), D = 2 innermost,
-        # it loops per element (4-5x the time at K = 64). PPO's rollout buffer gives A_t so (a view here).
+        """Eq. 2. From K = SUM_K_INNERMOST on, summed with A_t and theta_agg as (N, D, K) and (D, K):
+        with K innermost torch vectorises the product, the sum and their backward, where over (N, K, D),
+        D = 2 innermost, it loops per element (1.7x the time at K = 64). PPO's rollout buffer keeps A_t
+        so (`SourcesRolloutBuffer`), and the transpose is then a view. Below it, the two extra autograd
+        nodes cost more than the loops: the form over (N, K, D) as it reads."""
+        if self.n_sources < SUM_K_INNERMOST:
+            return (self.theta_agg * a.contiguous()).mean(dim=1)
         a_dk = a.transpose(1, 2).contiguous()
         return (a_dk * self.theta_agg.t().contiguous()).sum(dim=2) / self.n_sources
 

@@ -575,7 +575,8 @@ RUN_KEYS = ("name", "env", "method", "k", "seed")
 
 # The generation of the numbers this code computes for a transfer run: bumped whenever a change alters
 # a run's results bit for bit (2: the acting form of Eq. 2 and of SAC's pre-squash clip, SAC's one-op
-# rescaling, sigmoid-form tanh in large source banks; 3: Eq. 2's training form summed over K innermost).
+# rescaling, sigmoid-form tanh in large source banks; 3: Eq. 2's training form summed over K innermost
+# from K = 16 on, `heads.SUM_K_INNERMOST`).
 # Runs of different generations are not one experiment; `report` says so.
 # Plain `mlp` runs touch none of it and stay generation 1.
 NUMERICS = 3
