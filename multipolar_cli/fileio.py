@@ -232,7 +232,8 @@ def make_owned_dir(path: Path) -> Path:
     staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:
         atomic_write_json(staging / OWNER_FILE, owner_record())
-        os.chmod(staging, 0o777 & ~_umask())  # as any folder the user makes: mkdtemp's is 0700
+        # as any folder the user makes (mkdtemp's is 0700), keeping a setgid inherited from a shared parent
+        os.chmod(staging, (staging.stat().st_mode & 0o7000) | (0o777 & ~_umask()))
         os.rename(staging, path)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)

@@ -130,3 +130,26 @@ def test_agg_matrix_is_the_stacked_diagonals_of_theta_over_k(rng, k, d):
     a = th.tensor(rng.normal(size=(9, k, d)), dtype=th.float32)
     np.testing.assert_allclose((a.flatten(1) @ head.agg_matrix()).numpy(),
                                head.aggregate(a).detach().numpy(), rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("k,d", [(4, 2), (15, 3), (16, 1), (16, 2), (16, 16), (20, 1), (64, 2)])
+@pytest.mark.parametrize("layout", ["k_d", "d_k"])
+def test_the_training_form_is_eq2_with_its_gradient_whatever_the_memory_order(rng, k, d, layout):
+    """Below and from SUM_K_INNERMOST on, and over A_t in either memory order (the rollout buffer's
+    (D, K) one from K = 16 on): 1/K sum_k theta_k * a_k, and d/dtheta = mean over the batch of a / K."""
+    head = make_head(k, d, 8)
+    with th.no_grad():
+        head.theta_agg.copy_(th.as_tensor(rng.normal(size=(k, d)), dtype=th.float32))
+    a = th.as_tensor(rng.normal(size=(32, k, d)), dtype=th.float32)
+    if layout == "d_k":
+        a = a.transpose(1, 2).contiguous().transpose(1, 2)
+    f = head.aggregate(a)
+    expected = (head.theta_agg.detach().double()[None] * a.double()).sum(1) / k
+    np.testing.assert_allclose(f.detach().numpy(), expected.numpy(), rtol=1e-5, atol=1e-6)
+    w = th.as_tensor(rng.normal(size=(32, d)), dtype=th.float32)
+    (f * w).sum().backward()
+    np.testing.assert_allclose(head.theta_agg.grad.numpy(), ((w.double()[:, None, :] * a.double()).sum(0) / k).numpy(),
+                               rtol=1e-5, atol=1e-6)
+    # the same numbers from either memory order: a run's rounding does not depend on who gathered A_t
+    other = a.contiguous() if layout == "d_k" else a.transpose(1, 2).contiguous().transpose(1, 2)
+    assert th.equal(head.aggregate(other), f)

@@ -37,6 +37,14 @@ def _set_timesteps(d: Path, timesteps: list[int]) -> None:
     save_file(tensors, str(p), metadata=meta)
 
 
+def _set_tensor(d: Path, key: str, values: np.ndarray) -> None:
+    p = d / "episodes.safetensors"
+    with safe_open(str(p), "np") as f:
+        meta, tensors = f.metadata(), {k: f.get_tensor(k) for k in f.keys()}
+    tensors[key] = values
+    save_file(tensors, str(p), metadata=meta)
+
+
 def _meta_text(d: Path, text: str) -> None:
     p = d / "episodes.safetensors"
     with safe_open(str(p), "np") as f:
@@ -101,6 +109,10 @@ DAMAGE = {
     # finite, but a mean over two of them overflows (numpy's RuntimeWarning amid the table, inf in a CI)
     "csv-return-huge": (lambda d: _csv_only(d, ["100,0,1e308,10"]), "episode returns beyond ±1e15"),
     "csv-return-huge-negative": (lambda d: _csv_only(d, ["100,0,-1.7e308,10"]), "episode returns beyond ±1e15"),
+    "csv-returns-huge-sum-overflows": (lambda d: (_csv_only(d, ["50,0,1e308,10", "100,0,1e308,10"]),
+                                                  _status(d, episodes=2)), "episode returns beyond ±1e15"),
+    "return-tensor-int64-min": (lambda d: _set_tensor(d, "return", np.asarray([-2**63], np.int64)),
+                                "episode returns beyond ±1e15"),
 }
 
 
@@ -181,3 +193,12 @@ def test_figure_theta_with_deep_json(tmp_path, file, text):
     else:
         assert proc.returncode == 2 and not out.exists()
         assert proc.stderr.strip().startswith(f"error: {run / file}: ") and len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_integer_returns_in_a_run_file_count_as_their_values(tmp_path):
+    """A tampered file's uint64 5 is 5, not 2**64 - 5 through a negation."""
+    d = write_run(tmp_path, "ints", [(100, 0, 1.0, 10)], target=5, trained_steps=1000, budget=1000)
+    _set_tensor(d, "return", np.asarray([5], np.uint64))
+    proc = run_cli("report", str(tmp_path), "--format", "json", "--resamples", "100")
+    assert proc.returncode == 0 and "skipped" not in proc.stderr, proc.stderr[-2000:]
+    assert {r["mean"] for r in json.loads(proc.stdout)} == {5.0}

@@ -108,9 +108,13 @@ def test_an_owned_folder_appears_with_its_owner_or_not_at_all(tmp_path):
     assert json.loads((folder / OWNER_FILE).read_text())["pid"] == os.getpid()
     assert [p.name for p in folder.parent.iterdir()] == [folder.name]  # no set-up folder left beside it
     assert leftovers(folder.parent) == []
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    os.chmod(shared, 0o2775)  # a group's runs folder: what is made in it keeps the group
     mask = os.umask(0o027)
     try:  # the user's umask, as for the files in it (not mkdtemp's 0700)
-        assert (make_owned_dir(tmp_path / "runs" / "s").stat().st_mode & 0o777) == 0o750
+        assert (make_owned_dir(tmp_path / "runs" / "s").stat().st_mode & 0o7777) == 0o750
+        assert (make_owned_dir(shared / "s").stat().st_mode & 0o7777) == 0o2750
     finally:
         os.umask(mask)
 

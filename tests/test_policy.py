@@ -236,9 +236,10 @@ def test_the_joint_replay_buffer_shows_each_key_as_sb3s_does():
     assert np.isnan(buf.next_observations["obs"][0]).all()  # what the NaN diagnosis reads (jobs._finite_observations)
 
 
-@pytest.mark.parametrize("k", [5, 16])
-def test_the_rollout_buffer_gives_a_t_in_d_k_memory_with_sb3s_values(k):
-    """From K = 16 on, Eq. 2's training form sums over K innermost: PPO's minibatches bring A_t so, at no copy."""
+@pytest.mark.parametrize("k,d,n_envs,batch", [(5, 2, 3, 4), (16, 2, 3, 4), (16, 1, 1, 3), (20, 3, 2, 5)])
+def test_the_rollout_buffer_gives_a_t_in_d_k_memory_with_sb3s_values(k, d, n_envs, batch):
+    """From K = 16 on, Eq. 2's training form sums over K innermost: PPO's minibatches bring A_t so, at
+    no copy. With a short last minibatch, one env, D = 1, and the epochs' second pass over the buffer."""
     from multipolar_cli.training.heads import SUM_K_INNERMOST
 
     from gymnasium import spaces
@@ -247,28 +248,32 @@ def test_the_rollout_buffer_gives_a_t_in_d_k_memory_with_sb3s_values(k):
     from multipolar_cli.training.buffers import SourcesRolloutBuffer
 
     space = spaces.Dict({"obs": spaces.Box(-np.inf, np.inf, (3,), np.float32),
-                         "sources": spaces.Box(-1, 1, (k, 2), np.float32)})
+                         "sources": spaces.Box(-1, 1, (k, d), np.float32)})
     act = spaces.Box(-1, 1, (2,), np.float32)
     rng = np.random.default_rng(0)
-    ours, theirs = (cls(4, space, act, device="cpu", n_envs=3) for cls in (SourcesRolloutBuffer, DictRolloutBuffer))
+    ours, theirs = (cls(4, space, act, device="cpu", n_envs=n_envs) for cls in (SourcesRolloutBuffer, DictRolloutBuffer))
     for _ in range(4):
-        obs = {"obs": rng.normal(size=(3, 3)).astype(np.float32),
-               "sources": rng.uniform(-1, 1, (3, k, 2)).astype(np.float32)}
-        step = (rng.normal(size=(3, 2)).astype(np.float32), rng.normal(size=3), np.zeros(3),
-                th.as_tensor(rng.normal(size=(3, 1))), th.as_tensor(rng.normal(size=3)))
+        obs = {"obs": rng.normal(size=(n_envs, 3)).astype(np.float32),
+               "sources": rng.uniform(-1, 1, (n_envs, k, d)).astype(np.float32)}
+        step = (rng.normal(size=(n_envs, 2)).astype(np.float32), rng.normal(size=n_envs), np.zeros(n_envs),
+                th.as_tensor(rng.normal(size=(n_envs, 1))), th.as_tensor(rng.normal(size=n_envs)))
         for buf in (ours, theirs):
             buf.add(obs, *step)
     for buf in (ours, theirs):
-        buf.compute_returns_and_advantage(th.zeros(3, 1), np.zeros(3))
-    np.random.seed(1)
-    mine = list(ours.get(4))
-    np.random.seed(1)
-    for a, b in zip(mine, theirs.get(4)):
-        a_t = a.observations["sources"]
-        assert a_t.shape == (4, k, 2) and (a_t.transpose(1, 2) if k >= SUM_K_INNERMOST else a_t).is_contiguous()
-        for key in ("obs", "sources"):
-            assert th.equal(a.observations[key], b.observations[key])
-        assert th.equal(a.advantages, b.advantages) and th.equal(a.actions, b.actions)
+        buf.compute_returns_and_advantage(th.zeros(n_envs, 1), np.zeros(n_envs))
+    for epoch in range(2):
+        np.random.seed(epoch)
+        mine = list(ours.get(batch))
+        np.random.seed(epoch)
+        sizes = []
+        for a, b in zip(mine, theirs.get(batch), strict=True):
+            a_t = a.observations["sources"]
+            sizes.append(len(a_t))
+            assert a_t.shape[1:] == (k, d) and (a_t.transpose(1, 2) if k >= SUM_K_INNERMOST else a_t).is_contiguous()
+            for key in ("obs", "sources"):
+                assert th.equal(a.observations[key], b.observations[key])
+            assert th.equal(a.advantages, b.advantages) and th.equal(a.actions, b.actions)
+        assert sum(sizes) == 4 * n_envs
 
 
 def test_the_joint_replay_buffer_only_where_one_dtype_holds_every_key_exactly():
@@ -338,11 +343,24 @@ def test_a_run_whose_failure_cannot_be_written_leaves_no_folder(tmp_path, monkey
             return real(path, data)
         raise OSError(errno.ENOSPC, "No space left on device", str(path))
 
+    earlier = tmp_path / f"{job.name}.partial-0000abcd"  # an earlier attempt's recorded failure stays
+    earlier.mkdir()
+    real(earlier / "status.json", {"status": "failed", "error": "an earlier reason"})
     monkeypatch.setattr(training, "atomic_write_json", full_after_start)
     monkeypatch.setattr(training, "write_episodes", lambda work, *a: full_after_start(work / "episodes.csv", {}))
     with pytest.raises(OSError, match="No space left"):
         training.run_transfer(job, lambda steps, mean_return: None)
-    assert list(tmp_path.iterdir()) == []
+    assert list(tmp_path.iterdir()) == [earlier]
+
+
+def test_the_numerics_generation_is_what_a_run_computes():
+    from multipolar_cli.training.heads import SUM_K_INNERMOST
+    from multipolar_cli.training.jobs import NUMERICS, numerics
+
+    assert numerics("mlp", 0) == 1
+    assert numerics("multipolar", SUM_K_INNERMOST) == numerics("multipolar-fixed-agg", 64) == NUMERICS == 3
+    # generation 3 changed MULTIPOLAR's heads from K = 16 on only: the others compute generation 2's numbers
+    assert {numerics("multipolar", SUM_K_INNERMOST - 1), numerics("rpl", 1), numerics("a2t", 64)} == {2}
 
 
 def test_a_damaged_finished_run_is_trained_again_not_kept(tmp_path):

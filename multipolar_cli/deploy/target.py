@@ -325,7 +325,8 @@ def _build(meta: dict[str, Any], tensors: dict[str, th.Tensor], zoo: str | Path 
     # a tampered net_arch within training's bounds ([4096] * 16) took 99 s to build before load_state_dict
     # refused it: the file must hold at least the weights of one MLP of that shape
     sizes = [int(np.prod(obs_space.shape)), *cfg.net_arch]
-    implied, held = sum(a * b for a, b in zip(sizes, sizes[1:])), sum(t.numel() for t in tensors.values())
+    implied = sum(a * b for a, b in zip(sizes, sizes[1:]))
+    held = sum(t.numel() for k, t in tensors.items() if k.startswith("policy."))  # (what load_state_dict reads)
     if implied > held:
         raise ValueError(f"its net_arch {list(cfg.net_arch)[:8]} needs {implied:,} weights, the file holds {held:,}")
     if method != "mlp":

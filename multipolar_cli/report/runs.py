@@ -258,9 +258,11 @@ def _read_run(run_dir: str, files: frozenset[str] | set[str] | None = None) -> R
         raise _Skip("episode timesteps negative, NaN or out of order", scored)
     if t.size and t[-1] > steps:  # in time order, as written
         raise _Skip("episodes end after the trained steps", scored)
-    if not math.isfinite(run.returns.sum()):  # a NaN or inf anywhere makes the sum one (one pass, no temporary)
+    run.returns = run.returns.astype(np.float64, copy=False)  # (a tampered file's may be integers)
+    peak = float(np.abs(run.returns).max(initial=0.0))  # NaN if any is NaN; a sum could overflow to inf
+    if not math.isfinite(peak):
         raise _Skip("non-finite episode returns", scored)
-    if run.returns.size and max(run.returns.max(), -run.returns.min()) > MAX_ABS_RETURN:
+    if peak > MAX_ABS_RETURN:
         raise _Skip("episode returns beyond ±1e15", scored)
     return run
 
@@ -400,7 +402,9 @@ def read_episodes(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         f.seek(0)
         rows = csv.reader(f)
         try:
-            header = next(rows)
+            header = next(rows, None)
+            if header is None:  # emptied since its size was read
+                raise ValueError("no header row")
             ti, ri = header.index("timestep"), header.index("return")
             columns = (array("d"), array("d"))
             for row in rows:
@@ -415,9 +419,11 @@ def read_episodes(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
 def _csv_rows(path: str) -> int:
     """Data rows of an episodes.csv, counted without parsing it (-1 when it ends inside a row)."""
+    rows, last = 0, b""
     with open(path, "rb") as f:
-        data = f.read()
-    if not data:
+        for chunk in iter(lambda: f.read(1 << 24), b""):  # in chunks: it may have 4 GiB
+            rows, last = rows + chunk.count(b"\n"), chunk
+    if not last:
         return 0
-    return data.count(b"\n") - 1 if data.endswith(b"\n") else -1
+    return rows - 1 if last.endswith(b"\n") else -1
 

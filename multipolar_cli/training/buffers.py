@@ -110,7 +110,8 @@ class SourcesReplayBuffer(_SharedToTorch, DictReplayBuffer):
             width = int(np.prod(space.shape))
             self._keys.append((key, slice(start, start + width), tuple(space.shape), np.dtype(space.dtype)))
             start += width
-        dtype = np.result_type(*(space.dtype for space in observation_space.spaces.values()))  # one (`replay_buffer_class`)
+        # every key's dtype (`replay_buffer_class` picks this buffer only where they are one)
+        dtype = np.result_type(*(space.dtype for space in observation_space.spaces.values()))
         self.joint_observations = np.zeros((self.buffer_size, self.n_envs, start), dtype=dtype)
         self.joint_next_observations = np.zeros((self.buffer_size, self.n_envs, start), dtype=dtype)
 

@@ -36,7 +36,7 @@ def to_pre_tanh_(x: th.Tensor) -> th.Tensor:
 
 
 # From this many sources on, Eq. 2's training form sums over K innermost (`MultipolarHead.aggregate`):
-# at batch 256 its forward and backward took 0.9x the (N, K, D) form's time at K = 16, 0.58x at 64,
+# at batch 256 its forward and backward took 0.92x the (N, K, D) form's time at K = 16, 0.58x at 64,
 # 1.09-1.16x at K = 4-12 (2026-12-22)
 SUM_K_INNERMOST = 16
 
@@ -101,7 +101,7 @@ class MultipolarHead(TransferHead):
         D = 2 innermost, it loops per element (1.7x the time at K = 64). PPO's rollout buffer keeps A_t
         so (`SourcesRolloutBuffer`), and the transpose is then a view. Below it, the two extra autograd
         nodes cost more than the loops: the form over (N, K, D) as it reads."""
-        if self.n_sources < SUM_K_INNERMOST:
+        if self.n_sources < SUM_K_INNERMOST:  # (contiguous: the same rounding whatever A_t's memory order)
             return (self.theta_agg * a.contiguous()).mean(dim=1)
         a_dk = a.transpose(1, 2).contiguous()
         return (a_dk * self.theta_agg.t().contiguous()).sum(dim=2) / self.n_sources

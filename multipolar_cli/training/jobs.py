@@ -40,7 +40,7 @@ from multipolar_cli.errors import UserError
 from multipolar_cli.fileio import (OWNER_FILE, atomic_write, atomic_write_json, atomic_write_text, failed_attempts,
                                   make_owned_dir, remove, small_json)
 from multipolar_cli.report.runs import counts
-from multipolar_cli.training.heads import theta_agg
+from multipolar_cli.training.heads import METHODS, SUM_K_INNERMOST, MultipolarHead, theta_agg
 from multipolar_cli.envs.instances import Instance, same_dynamics
 from multipolar_cli.training.policies import MultipolarPolicy, MultipolarSACPolicy
 from multipolar_cli.training.ppo import PPO
@@ -452,9 +452,10 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
         raise
     except BaseException:
         status = small_json(work / "status.json")
-        if not (isinstance(status, dict) and status.get("status") == "failed"):
-            shutil.rmtree(work, ignore_errors=True)  # its failure could not be written (a full disk): no record
-        remove(failed_attempts(Path(job.runs), job.name, keep=work))  # the newest failure is the one to read
+        if isinstance(status, dict) and status.get("status") == "failed":
+            remove(failed_attempts(Path(job.runs), job.name, keep=work))  # the newest failure is the one to read
+        else:  # its failure could not be written (a full disk): no record, and the older ones stay
+            shutil.rmtree(work, ignore_errors=True)
         raise
     kept = not install_run(work, final_dir, job.overwrite)
     return {"name": job.name, "path": str(final_dir), "final_return": status["final_return"], "skipped": kept}
@@ -483,7 +484,7 @@ def train_into(job: TransferJob, work: Path, report: ProgressFn) -> dict[str, An
         inst = Instance.model_validate(job.instance)
         cfg = resolve(family, job.config)
     except (UserError, ValueError) as e:
-        atomic_write_json(work / "status.json", {"status": "failed", "started": started, "error": str(e)})
+        atomic_write_json(work / "status.json", {"status": "failed", "started": started, "error": str(e)[:MAX_ERROR]})
         raise
     config = {
         "name": job.name, "env": family.name, "env_id": family.env_id, "method": job.method,
@@ -492,7 +493,7 @@ def train_into(job: TransferJob, work: Path, report: ProgressFn) -> dict[str, An
                    "instances_file": job.meta.get("instances_file"), "physics": inst.physics},
         "sources": job.source_records or [{"id": i, "content_hash": h} for i, h in zip(job.sources, job.source_hashes)],
         "zoo": job.zoo, "hyperparameters": job.config, "versions": _versions(),
-        "numerics": 1 if job.method == "mlp" else NUMERICS,
+        "numerics": numerics(job.method, len(job.sources)),
     }
     if job.meta.get("design"):
         config["design"] = job.meta["design"]
@@ -528,7 +529,7 @@ def train_into(job: TransferJob, work: Path, report: ProgressFn) -> dict[str, An
     except KeyboardInterrupt:
         raise
     except BaseException as e:
-        atomic_write_json(work / "status.json", {"status": "failed", "started": started, "error": str(e)})
+        atomic_write_json(work / "status.json", {"status": "failed", "started": started, "error": str(e)[:MAX_ERROR]})
         raise
     finally:
         if venv is not None:
@@ -576,10 +577,19 @@ RUN_KEYS = ("name", "env", "method", "k", "seed")
 # The generation of the numbers this code computes for a transfer run: bumped whenever a change alters
 # a run's results bit for bit (2: the acting form of Eq. 2 and of SAC's pre-squash clip, SAC's one-op
 # rescaling, sigmoid-form tanh in large source banks; 3: Eq. 2's training form summed over K innermost
-# from K = 16 on, `heads.SUM_K_INNERMOST`).
-# Runs of different generations are not one experiment; `report` says so.
-# Plain `mlp` runs touch none of it and stay generation 1.
+# from K = 16 on, `heads.SUM_K_INNERMOST`). A run records the generation of what it computes (`numerics`):
+# plain `mlp` runs touch none of it and stay generation 1. Runs of different generations are not one
+# experiment; `report` says so.
 NUMERICS = 3
+MAX_ERROR = 10_000  # characters of a failure's reason kept in status.json (readers take 1 MiB at most)
+
+
+def numerics(method: str, k: int) -> int:
+    """The numerics generation of a run of `method` with K = k sources, as it computes them: generation
+    3 changed only MULTIPOLAR's heads from K = SUM_K_INNERMOST on."""
+    if method == "mlp":
+        return 1
+    return NUMERICS if k >= SUM_K_INNERMOST and METHODS[method][0] is MultipolarHead else 2
 
 
 def config_digest(config: dict) -> str:
