@@ -161,7 +161,8 @@ class _StackedMLP:
                 mean[g, 0] = s.obs_mean
                 std[g, 0] = np.sqrt(s.obs_var + s.obs_epsilon)
                 clip[g] = s.obs_clip
-        self.mean, self.std, self.clip = mean, std, clip
+        # one clip for all (as usual): a scalar, which np.clip takes in half the time of a (G, 1, 1) array
+        self.mean, self.std, self.clip = mean, std, float(clip.flat[0]) if np.all(clip == clip.flat[0]) else clip
         self.eye = np.eye(self.action_dim, dtype=np.float32)
         self.reset_tiles()
         if s0.output != "argmax":
@@ -189,21 +190,24 @@ class _StackedMLP:
         return h
 
     def reset_tiles(self) -> None:
-        """Forget the tiled biases (after `biases` or `b1_joint` are replaced; they are read-only, as the
-        tiles are copies of them)."""
-        for b in (*self.biases, self.b1_joint):
+        """Forget the tiled biases and statistics (after `biases`, `b1_joint`, `mean` or `std` are
+        replaced; they are read-only, as the tiles are copies of them)."""
+        for b in (*self.biases, self.b1_joint, self.mean, self.std):
             b.flags.writeable = False
-        # at N = 1 a bias is its own tile; without statistics layer 1 adds its joint bias (N, G*H)
-        self._tiles: dict[int, list[np.ndarray]] = {1: [self.biases[0] if self.normalized else self.b1_joint,
-                                                        *self.biases[1:]]}
+        # at N = 1 a bias is its own tile; without statistics layer 1 adds its joint bias (N, G*H). The
+        # statistics' tiles come last: (G, n, obs_dim) each, float64 (two floats' worth of the budget)
+        first = [self.biases[0] if self.normalized else self.b1_joint, *self.biases[1:]]
+        self._tiles: dict[int, list[np.ndarray]] = {1: first + ([self.mean, self.std] if self.normalized else [])}
 
     def _tile(self, n: int) -> list[np.ndarray]:
-        """Each layer's biases repeated to a batch of n: (G, n, out), or (n, G*H) for the joint layer 1.
-        Adding a broadcast bias runs NumPy's inner loop over many short rows; adding a tile is one pass
-        over contiguous memory, the same sums (at K = 64, N = 8: 4-8 us less a layer). Cached per batch
-        size, TILED_FLOATS in all per stack; past that, the broadcast biases."""
-        held = sum(b.size for m, tiles in self._tiles.items() if m != 1 for b in tiles)
-        if held + n * sum(b.size for b in self.biases) > TILED_FLOATS:
+        """Each layer's biases repeated to a batch of n: (G, n, out), or (n, G*H) for the joint layer 1,
+        and the sources' observation statistics (G, n, obs_dim). Adding a broadcast bias runs NumPy's
+        inner loop over many short rows (of the obs_dim values of a statistic: 6 for Acrobot); a tile is
+        one pass over contiguous memory, the same sums (at K = 64, N = 8: 4-8 us less a layer; Acrobot's
+        normalisation at N = 16, 32 us before). Cached per batch size, TILED_FLOATS in all per stack;
+        past that, the broadcast ones."""
+        held = sum(b.nbytes // 4 for m, tiles in self._tiles.items() if m != 1 for b in tiles)
+        if held + n * sum(b.nbytes // 4 for b in self._tiles[1]) > TILED_FLOATS:
             return self._tiles[1]
         tiles = [np.ascontiguousarray(np.broadcast_to(b, (self.n, n, b.shape[2]) if b.ndim == 3 else (n, b.size)))
                  for b in self._tiles[1]]
@@ -218,7 +222,7 @@ class _StackedMLP:
         """(N, obs_dim) raw observations -> (N, G, D) actions."""
         biases = self._tiles.get(len(obs)) or self._tile(len(obs))
         if self.normalized:  # each source sees the observation normalised with its own statistics
-            h = np.matmul(normalize_obs(obs[None], self.mean, self.std, self.clip), self.weights[0])
+            h = np.matmul(normalize_obs(obs[None], biases[-2], biases[-1], self.clip), self.weights[0])
         else:  # one GEMM for all G sources: (N, G*H), activated while contiguous
             h = obs.astype(np.float32, copy=False) @ self.w1_joint
         h += biases[0]
