@@ -11,6 +11,7 @@ import io
 import json
 import pickle
 import re
+import warnings
 import zipfile
 from pathlib import Path
 
@@ -266,8 +267,24 @@ def test_malformed_and_oversized_zips_are_refused(tmp_path):
             for _ in range(300):
                 f.write(chunk)
     assert bomb.stat().st_size < 2 << 20
+    twice = tmp_path / "twice.zip"  # a second data member: zipfile reads the last, a scanner may read the first
+    with zipfile.ZipFile(zip_path) as zin, zipfile.ZipFile(twice, "w") as zout, warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # zipfile's "Duplicate name" warning: what is being made
+        for info in zin.infolist():
+            zout.writestr(info, zin.read(info.filename))
+        zout.writestr("data", b"{}")
+    inner = io.BytesIO()  # policy.pth (torch's own zip) with a record given twice
+    with zipfile.ZipFile(zip_path) as zin:
+        with zipfile.ZipFile(io.BytesIO(zin.read("policy.pth"))) as pth, zipfile.ZipFile(inner, "w") as out, \
+                warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            records = [(info.filename, pth.read(info.filename)) for info in pth.infolist()]
+            for name, raw in records + records[-1:]:  # (writestr of a ZipInfo would move its header offset)
+                out.writestr(zipfile.ZipInfo(name), raw)
+    twice_pth = rezip(zip_path, tmp_path / "twice-pth.zip", {"policy.pth": inner.getvalue()})
     expected = {**{tmp_path / n: p for n, (_, p) in cases.items()}, no_policy: "no policy.pth in the zip",
-                many: "a zip of 300 members", bomb: "refused as a possible zip bomb"}
+                many: "a zip of 300 members", bomb: "refused as a possible zip bomb",
+                twice: "the zip holds 2 members named data", twice_pth: "policy.pth holds two records of one name"}
     for path, phrase in expected.items():
         if path.name in ("garbage.zip", "bomb.zip"):  # the CLI's contract once; the rest in-process
             proc = run_cli("zoo", "import-sb3", str(path), "--env", "cartpole", "--default-instance",

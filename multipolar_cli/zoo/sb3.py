@@ -129,6 +129,8 @@ def _check_torch_zip(raw: bytes, label: str) -> None:
         raise UserError(f"SB3 model {label}: policy.pth is not in PyTorch's zip format") from None
     if len(infos) > MAX_TENSORS + 16:
         raise UserError(f"SB3 model {label}: policy.pth has {len(infos)} records, more than an MLP policy's")
+    if len({i.filename for i in infos}) != len(infos):
+        raise UserError(f"SB3 model {label}: policy.pth holds two records of one name, which torch.save never writes")
     if any(i.compress_type != zipfile.ZIP_STORED for i in infos) or sum(i.file_size for i in infos) > len(raw):
         raise UserError(f"SB3 model {label}: policy.pth has compressed records, which torch.save never writes")
 
@@ -187,6 +189,12 @@ def read_sb3_zip(path: str | Path) -> SB3Zip:
     label = path.name
     try:
         with zipfile.ZipFile(path) as zf:
+            # two members of one name: Python's zipfile reads the last, other readers (a scanner) the first
+            names = [i.filename for i in zf.infolist()]
+            twice = next((n for n in ("data", "policy.pth", "_stable_baselines3_version") if names.count(n) > 1), None)
+            if twice is not None:
+                raise UserError(f"SB3 model {label}: the zip holds {names.count(twice)} members named {twice} "
+                                "(which one is read depends on the reader)")
             data_raw = _read_member(zf, "data", MAX_DATA_BYTES, label)
             policy_raw = _read_member(zf, "policy.pth", MAX_POLICY_BYTES, label)
             version_raw = _read_member(zf, "_stable_baselines3_version", MAX_VERSION_BYTES, label)
