@@ -109,6 +109,8 @@ def test_acting_form_without_grad_follows_theta_agg_through_training(rng, opts):
         with th.no_grad():
             acting = head(x)
         np.testing.assert_allclose(acting.numpy(), head(x).detach().numpy(), atol=1e-6)
+        if opts.get("pre_tanh"):  # SAC acts with the training form itself (theta_agg moves every step)
+            assert th.equal(acting, head(x))
         loss = (head(x) - 1.0).pow(2).sum()
         opt.zero_grad()
         loss.backward()

@@ -126,12 +126,11 @@ class MultipolarHead(TransferHead):
 
     def forward(self, latent: Latent) -> th.Tensor:
         hs, a = latent
-        if not th.is_grad_enabled():
-            # acting (rollouts, evaluation, SAC's targets): Eq. 2 as one matmul with the cached M, at
-            # half the cost of the form below; equal to it up to float32 rounding (the order of the sum)
-            if not self.pre_tanh:
-                return th.addmm(self.residual(hs), a.flatten(1), self.agg_matrix())  # Eqs. 2-3 in one op
-            return to_pre_tanh_(a.flatten(1) @ self.agg_matrix()) + self.residual(hs)
+        if not th.is_grad_enabled() and not self.pre_tanh:
+            # acting (PPO's rollouts, evaluation): Eqs. 2-3 as one matmul with the cached M, at half the
+            # cost of the form below; equal to it up to float32 rounding (the order of the sum). Not for
+            # SAC, whose theta_agg changes with every gradient step: M was rebuilt for nearly every call
+            return th.addmm(self.residual(hs), a.flatten(1), self.agg_matrix())
         f_agg = self.aggregate(a)
         if self.pre_tanh:
             f_agg = to_pre_tanh_(f_agg)

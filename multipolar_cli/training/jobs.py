@@ -493,7 +493,7 @@ def train_into(job: TransferJob, work: Path, report: ProgressFn) -> dict[str, An
                    "instances_file": job.meta.get("instances_file"), "physics": inst.physics},
         "sources": job.source_records or [{"id": i, "content_hash": h} for i, h in zip(job.sources, job.source_hashes)],
         "zoo": job.zoo, "hyperparameters": job.config, "versions": _versions(),
-        "numerics": numerics(job.method, len(job.sources)),
+        "numerics": numerics(job.method, len(job.sources), cfg.algorithm),
     }
     if job.meta.get("design"):
         config["design"] = job.meta["design"]
@@ -577,19 +577,24 @@ RUN_KEYS = ("name", "env", "method", "k", "seed")
 # The generation of the numbers this code computes for a transfer run: bumped whenever a change alters
 # a run's results bit for bit (2: the acting form of Eq. 2 and of SAC's pre-squash clip, SAC's one-op
 # rescaling, sigmoid-form tanh in large source banks; 3: Eq. 2's training form summed over K innermost
-# from K = 16 on, `heads.SUM_K_INNERMOST`). A run records the generation of what it computes (`numerics`):
+# from K = 16 on, `heads.SUM_K_INNERMOST`; 4: SAC's MULTIPOLAR heads act with the training form of Eq. 2,
+# not the cached matrix, at every K). A run records the generation of what it computes (`numerics`):
 # plain `mlp` runs touch none of it and stay generation 1. Runs of different generations are not one
 # experiment; `report` says so.
-NUMERICS = 3
+NUMERICS = 4
 MAX_ERROR = 10_000  # characters of a failure's reason kept in status.json (readers take 1 MiB at most)
 
 
-def numerics(method: str, k: int) -> int:
+def numerics(method: str, k: int, algorithm: str = "ppo") -> int:
     """The numerics generation of a run of `method` with K = k sources, as it computes them: generation
-    3 changed only MULTIPOLAR's heads from K = SUM_K_INNERMOST on."""
+    3 changed only MULTIPOLAR's heads from K = SUM_K_INNERMOST on, 4 only their SAC runs (every K)."""
     if method == "mlp":
         return 1
-    return NUMERICS if k >= SUM_K_INNERMOST and METHODS[method][0] is MultipolarHead else 2
+    if METHODS[method][0] is not MultipolarHead:
+        return 2
+    if algorithm == "sac":
+        return 4
+    return 3 if k >= SUM_K_INNERMOST else 2
 
 
 def config_digest(config: dict) -> str:
