@@ -165,14 +165,18 @@ def test_foreach_adam_trains_bitwise_like_sb3_default(rng, monkeypatch, family_n
     ("lunarlander", {"learning_starts": 32, "batch_size": 32}),  # SAC
     ("lunarlander", {"learning_starts": 32, "batch_size": 32, "normalize_obs": True}),  # SAC under VecNormalize
     ("lunarlander", {"learning_starts": 32, "batch_size": 32, "n_envs": 2, "buffer_size": 64}),  # wrapping around
+    ("cartpole", {"n_envs": 2, "n_steps": 32, "batch_size": 16, "k": 16}),  # A_t in (D, K) memory
+    ("lunarlander", {"learning_starts": 32, "batch_size": 32, "n_envs": 2, "buffer_size": 64, "k": 16}),
 ])
 def test_sources_buffers_train_bitwise_like_sb3s(rng, monkeypatch, family_name, overrides):
-    # the buffers that skip a copy per minibatch are a speed-up only: same seed, same weights
+    # the buffers that skip a copy per minibatch (and keep A_t in (D, K) memory from K = 16 on) are a
+    # speed-up only: same seed, same weights
     from stable_baselines3.common.buffers import DictReplayBuffer, DictRolloutBuffer
 
     from multipolar_cli.training import jobs as training
 
-    cfg, train = small_transfer(rng, family_name, overrides)
+    overrides = dict(overrides)
+    cfg, train = small_transfer(rng, family_name, overrides, overrides.pop("k", 2))
 
     def trained():
         model, weights = train()
@@ -234,6 +238,40 @@ def test_the_joint_replay_buffer_shows_each_key_as_sb3s_does():
     assert buf.observations["obs"].shape == (2, 2, 3) and buf.observations["sources"].shape == (2, 2, 2, 2)
     assert np.array_equal(buf.observations["obs"][0], obs["obs"]) and np.all(buf.next_observations["sources"][0] == -0.5)
     assert np.isnan(buf.next_observations["obs"][0]).all()  # what the NaN diagnosis reads (jobs._finite_observations)
+
+
+@pytest.mark.parametrize("k,d", [(5, 2), (16, 2), (16, 1), (20, 3)])
+def test_the_joint_replay_buffer_gives_sb3s_samples_a_t_in_d_k_memory_from_k_16(k, d):
+    from gymnasium import spaces
+    from stable_baselines3.common.buffers import DictReplayBuffer
+
+    from multipolar_cli.training.buffers import SourcesReplayBuffer
+    from multipolar_cli.training.heads import SUM_K_INNERMOST
+
+    space = spaces.Dict({"obs": spaces.Box(-np.inf, np.inf, (3,), np.float32),
+                         "sources": spaces.Box(-1, 1, (k, d), np.float32)})
+    act = spaces.Box(-1, 1, (2,), np.float32)
+    rng = np.random.default_rng(0)
+    ours, theirs = (cls(5, space, act, device="cpu", n_envs=2) for cls in (SourcesReplayBuffer, DictReplayBuffer))
+    for _ in range(7):  # past the buffer's end: it wraps
+        obs, nxt = ({"obs": rng.normal(size=(2, 3)).astype(np.float32),
+                     "sources": rng.uniform(-1, 1, (2, k, d)).astype(np.float32)} for _ in range(2))
+        step = (rng.normal(size=(2, 2)).astype(np.float32), rng.normal(size=2), np.zeros(2), [{}, {}])
+        for buf in (ours, theirs):
+            buf.add(obs, nxt, *step)
+    for key in ("obs", "sources"):
+        assert np.array_equal(ours.observations[key], theirs.observations[key])
+        assert np.array_equal(ours.next_observations[key], theirs.next_observations[key])
+    for seed in range(3):
+        np.random.seed(seed)
+        mine = ours.sample(4)
+        np.random.seed(seed)
+        ref = theirs.sample(4)
+        for a, b in ((mine.observations, ref.observations), (mine.next_observations, ref.next_observations)):
+            assert th.equal(a["obs"], b["obs"]) and th.equal(a["sources"], b["sources"])
+            dk = k >= SUM_K_INNERMOST
+            assert a["sources"].shape == (4, k, d) and (a["sources"].transpose(1, 2) if dk else a["sources"]).is_contiguous()
+        assert th.equal(mine.actions, ref.actions) and th.equal(mine.rewards, ref.rewards)
 
 
 @pytest.mark.parametrize("k,d,n_envs,batch", [(5, 2, 3, 4), (16, 2, 3, 4), (16, 1, 1, 3), (20, 3, 2, 5)])

@@ -93,7 +93,8 @@ def replay_buffer_class(observation_space: spaces.Dict) -> type[DictReplayBuffer
 
 class SourcesReplayBuffer(_SharedToTorch, DictReplayBuffer):
     """SAC's DictReplayBuffer with a transition's s_t and A_t side by side in one row, its sampled
-    tensors sharing the gathered arrays.
+    tensors sharing the gathered arrays; from K = SUM_K_INNERMOST sources on, A_t kept in (D, K)
+    memory order under its (K, D) shape, as `SourcesRolloutBuffer` does and for the same reason.
 
     A sample draws random rows of a large buffer: each gathered row is a cache miss, and SB3 gathers
     one array per key. Here one gather per observation (s_t, then s_t+1) brings both keys, which are
@@ -110,6 +111,8 @@ class SourcesReplayBuffer(_SharedToTorch, DictReplayBuffer):
             width = int(np.prod(space.shape))
             self._keys.append((key, slice(start, start + width), tuple(space.shape), np.dtype(space.dtype)))
             start += width
+        k = observation_space["sources"].shape[0] if "sources" in observation_space.spaces else 0
+        self._dk = "sources" if k >= SUM_K_INNERMOST else None  # the key whose columns hold vec(A_t^T)
         # every key's dtype (`replay_buffer_class` picks this buffer only where they are one)
         dtype = np.result_type(*(space.dtype for space in observation_space.spaces.values()))
         self.joint_observations = np.zeros((self.buffer_size, self.n_envs, start), dtype=dtype)
@@ -120,14 +123,17 @@ class SourcesReplayBuffer(_SharedToTorch, DictReplayBuffer):
     next_observations = _PerKey("joint_next_observations")  # type: ignore[assignment]
 
     def per_key(self, joint: np.ndarray) -> dict[str, np.ndarray]:
-        """(..., width) joint rows -> {key: (..., *shape)} views."""
-        return {key: joint[..., cols].reshape(*joint.shape[:-1], *shape) for key, cols, shape, _ in self._keys}
+        """(..., width) joint rows -> {key: (..., *shape)} views (A_t's in (D, K) memory, see above)."""
+        lead = joint.shape[:-1]
+        return {key: joint[..., cols].reshape(*lead, *shape[::-1]).swapaxes(-1, -2) if key == self._dk else
+                joint[..., cols].reshape(*lead, *shape) for key, cols, shape, _ in self._keys}
 
     def add(self, obs: dict[str, np.ndarray], next_obs: dict[str, np.ndarray], action: np.ndarray,
             reward: np.ndarray, done: np.ndarray, infos: list[dict[str, Any]]) -> None:
         pos, n = self.pos, self.n_envs
         for joint, o in ((self.joint_observations, obs), (self.joint_next_observations, next_obs)):
-            np.concatenate([o[key].reshape(n, -1) for key, _, _, _ in self._keys], axis=1, out=joint[pos])
+            np.concatenate([(o[key].reshape(n, *shape).swapaxes(-1, -2) if key == self._dk else o[key]).reshape(n, -1)
+                            for key, _, shape, _ in self._keys], axis=1, out=joint[pos])
         # the rest as SB3's DictReplayBuffer.add (assignments copy: nothing is kept by reference)
         self.actions[pos] = action.reshape((self.n_envs, self.action_dim))
         self.rewards[pos] = reward
@@ -153,6 +159,8 @@ class SourcesReplayBuffer(_SharedToTorch, DictReplayBuffer):
         )
 
     def _split(self, rows: np.ndarray) -> dict[str, np.ndarray]:
-        """(B, width) gathered rows -> {key: (B, *shape)}, each a fresh contiguous array of its own dtype."""
-        return {key: np.ascontiguousarray(v, dtype=dtype)
+        """(B, width) gathered rows -> {key: (B, *shape)}, each a fresh array of its own dtype, contiguous
+        in its memory order (A_t's (D, K) kept)."""
+        return {key: np.ascontiguousarray(v.swapaxes(-1, -2), dtype=dtype).swapaxes(-1, -2) if key == self._dk else
+                np.ascontiguousarray(v, dtype=dtype)
                 for (key, v), (_, _, _, dtype) in zip(self.per_key(rows).items(), self._keys)}

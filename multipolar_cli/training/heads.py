@@ -98,8 +98,8 @@ class MultipolarHead(TransferHead):
     def aggregate(self, a: th.Tensor) -> th.Tensor:
         """Eq. 2. From K = SUM_K_INNERMOST on, summed with A_t and theta_agg as (N, D, K) and (D, K):
         with K innermost torch vectorises the product, the sum and their backward, where over (N, K, D),
-        D = 2 innermost, it loops per element (1.7x the time at K = 64). PPO's rollout buffer keeps A_t
-        so (`SourcesRolloutBuffer`), and the transpose is then a view. Below it, the two extra autograd
+        D = 2 innermost, it loops per element (1.7x the time at K = 64). PPO's rollout buffer and SAC's
+        replay buffer keep A_t so (`buffers`), and the transpose is then a view. Below it, the two extra autograd
         nodes cost more than the loops: the form over (N, K, D) as it reads."""
         if self.n_sources < SUM_K_INNERMOST:  # (contiguous: the same rounding whatever A_t's memory order)
             return (self.theta_agg * a.contiguous()).mean(dim=1)
@@ -128,9 +128,10 @@ class MultipolarHead(TransferHead):
         hs, a = latent
         if not th.is_grad_enabled() and not self.pre_tanh:
             # acting (PPO's rollouts, evaluation): Eqs. 2-3 as one matmul with the cached M, at half the
-            # cost of the form below; equal to it up to float32 rounding (the order of the sum). Not for
-            # SAC, whose theta_agg changes with every gradient step: M was rebuilt for nearly every call
+            # cost of the forms below; equal to them up to float32 rounding (the order of the sum)
             return th.addmm(self.residual(hs), a.flatten(1), self.agg_matrix())
+        # SAC acts with the training form: its theta_agg changes with every gradient step, so M would be
+        # rebuilt for nearly every call
         f_agg = self.aggregate(a)
         if self.pre_tanh:
             f_agg = to_pre_tanh_(f_agg)
