@@ -526,3 +526,37 @@ def test_obs_to_tensor_gives_sb3s_tensors_and_checks(rng, algo):
             assert not np.shares_memory(ours[key].numpy(), o[key])  # a copy, as SB3's
     with pytest.raises(ValueError, match="Unexpected observation shape"):
         policy.obs_to_tensor({"obs": np.zeros((2, n_obs + 1), np.float32), "sources": o["sources"]})
+
+
+def test_sacs_one_pass_mode_switch_sets_the_flags_sb3s_does(rng):
+    """`MultipolarSACPolicy.set_training_mode` sets every module's flag as SACPolicy's recursive one
+    does (the target critics stay in eval mode), and a module whose class overrides `train` still
+    gets its own call."""
+    from stable_baselines3.sac.policies import SACPolicy
+    from torch import nn
+
+    from multipolar_cli.training.policies import set_mode
+
+    cfg, train = small_transfer(rng, "lunarlander", {"learning_starts": 32, "batch_size": 32})
+    ours, _ = train()
+    ref, _ = train()
+
+    calls = []
+
+    class Recording(nn.Linear):
+        def train(self, mode=True):
+            calls.append(mode)
+            return super().train(mode)
+
+    ours.policy.actor.mu.extra = Recording(2, 2)
+    ref.policy.actor.mu.extra = Recording(2, 2)
+    for mode in (False, True, False):
+        ours.policy.set_training_mode(mode)
+        SACPolicy.set_training_mode(ref.policy, mode)
+        flags = {name: m.training for name, m in ours.policy.named_modules()}
+        assert flags == {name: m.training for name, m in ref.policy.named_modules()}
+        assert flags["actor.latent_pi"] is mode and flags["critic.qf0.0"] is mode and not flags["critic_target"]
+    assert calls == [False, False, True, True, False, False]  # ours and SB3's, each switch
+    seq = nn.Sequential(nn.Linear(2, 2), nn.Sequential(nn.Tanh()))
+    set_mode(seq, False)
+    assert not any(m.training for m in seq.modules())

@@ -102,6 +102,21 @@ def unchecked(dist: Distribution) -> Distribution:
     return dist
 
 
+def set_mode(module: nn.Module, mode: bool) -> None:
+    """`module.train(mode)` without `nn.Module.__setattr__` for each submodule's flag, ~1 us apiece: SAC
+    switches its actor and critics (~40 modules) twice per env step, for acting and for its gradient
+    step, which took ~2 % of a LunarLander step. The same flags; a class that overrides `train` gets
+    its own call."""
+    stack = [module]
+    while stack:
+        m = stack.pop()
+        if type(m).train is not nn.Module.train:
+            m.train(mode)
+            continue
+        m.__dict__["training"] = mode  # where nn.Module.__setattr__ puts a bool
+        stack.extend(c for c in m._modules.values() if c is not None)
+
+
 def _check_obs_space(observation_space: spaces.Space) -> None:
     if not isinstance(observation_space, spaces.Dict) or set(observation_space.spaces) != {"obs", "sources"}:
         raise ValueError("MULTIPOLAR policies need observations {'obs', 'sources'}: wrap the env in SourceActions")
@@ -275,6 +290,13 @@ class MultipolarSACPolicy(SACPolicy):
         super().__init__(observation_space, action_space, lr_schedule, **kwargs)
 
     obs_to_tensor = sources_obs_to_tensor
+
+    def set_training_mode(self, mode: bool) -> None:
+        """SACPolicy's (the actor and critics; the target critics stay in eval mode), in `set_mode`'s
+        one pass each."""
+        set_mode(self.actor, mode)
+        set_mode(self.critic, mode)
+        self.__dict__["training"] = mode
 
     def make_actor(self, features_extractor: BaseFeaturesExtractor | None = None) -> MultipolarActor:
         actor_kwargs = self._update_features_extractor(self.actor_kwargs, features_extractor)
