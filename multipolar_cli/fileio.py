@@ -18,7 +18,16 @@ from multipolar_cli.errors import UserError
 
 
 def _umask() -> int:
-    mask = os.umask(0o022)
+    """The process's umask, read where Linux shows it (/proc/self/status, since 4.7): setting it to
+    read it back would, for that moment, give files another thread creates the wrong mode."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)  # elsewhere: set and restore
     os.umask(mask)
     return mask
 

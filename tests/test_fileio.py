@@ -15,6 +15,20 @@ def test_atomic_write_gives_the_usual_permissions_not_mkstemps_private_ones(tmp_
     assert not list(tmp_path.glob(".*.tmp"))
 
 
+@pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="Linux's /proc shows the umask")
+def test_the_umask_is_read_without_setting_it(monkeypatch):
+    from multipolar_cli import fileio
+
+    old = os.umask(0o027)
+    try:
+        # setting it, even for a moment, would give files another thread creates that moment's mode
+        monkeypatch.setattr(fileio.os, "umask", lambda mask: pytest.fail("the umask was set to read it"))
+        assert fileio._umask() == 0o027
+    finally:
+        monkeypatch.undo()
+        os.umask(old)
+
+
 def test_atomic_write_leaves_nothing_when_the_writer_fails(tmp_path):
     with pytest.raises(TypeError):
         atomic_write_json(tmp_path / "b.json", {"x": object()})
