@@ -296,6 +296,8 @@ def test_fetch_takes_file_names_as_names_not_patterns(hub, inproc, zoo_files):
     assert (folder / "b*.zip").read_bytes() == b"a star"
     fetched = sorted(unquote(Path(p).name) for p in hub.requests("GET") if "/resolve/" in p)
     assert fetched == ["[a].zip", "b*.zip"]
+    with pytest.raises(UserError, match=r"has no file named \[c\]\.zip$"):  # as named, not as its escaped pattern
+        zoo_hub.fetch(REPO, None, ["[c].zip"])
 
 
 def test_list_files_online_and_from_the_cache(monkeypatch, hub, inproc, zoo_files):

@@ -103,18 +103,22 @@ def snapshot(repo_id: str, revision: str | None, patterns: Sequence[str]) -> tup
     that commit: it may also hold files other tools fetched into the shared cache, so pick files with
     `matching_files(folder, patterns)`.
     """
-    _check_repo_id(repo_id)
-    _check_revision(repo_id, revision)
-    folder, commit, files = _snapshot(repo_id, revision, patterns)
-    if not files:
-        raise UserError(f"hub: {_where(repo_id, revision, commit)} has no files matching {', '.join(patterns)}")
-    return folder, commit
+    return _snapshot_of(repo_id, revision, patterns, f"no files matching {', '.join(patterns)}")
 
 
 def fetch(repo_id: str, revision: str | None, names: Sequence[str]) -> tuple[Path, str]:
     """`snapshot` of exactly the files `names` (repo paths, not patterns: a repo's `[a].zip` is that file,
     not `a.zip`)."""
-    return snapshot(repo_id, revision, [glob.escape(n) for n in names])
+    return _snapshot_of(repo_id, revision, [glob.escape(n) for n in names], f"no file named {', '.join(names)}")
+
+
+def _snapshot_of(repo_id: str, revision: str | None, patterns: Sequence[str], missing: str) -> tuple[Path, str]:
+    _check_repo_id(repo_id)
+    _check_revision(repo_id, revision)
+    folder, commit, files = _snapshot(repo_id, revision, patterns)
+    if not files:
+        raise UserError(f"hub: {_where(repo_id, revision, commit)} has {missing}")
+    return folder, commit
 
 
 def pull(repo_id: str, revision: str | None, zoo_dir: Path, overwrite: bool = False) -> tuple[list[Path], str]:
