@@ -15,7 +15,15 @@ def test_atomic_write_gives_the_usual_permissions_not_mkstemps_private_ones(tmp_
     assert not list(tmp_path.glob(".*.tmp"))
 
 
-@pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="Linux's /proc shows the umask")
+def _proc_shows_umask() -> bool:
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            return any(line.startswith("Umask:") for line in f)
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not _proc_shows_umask(), reason="Linux's /proc shows the umask since 4.7")
 def test_the_umask_is_read_without_setting_it(monkeypatch):
     from multipolar_cli import fileio
 

@@ -99,8 +99,9 @@ def test_shapes(k, rng):
 
 @pytest.mark.parametrize("opts", [{}, {"pre_tanh": True}, {"state_aux": False}, {"adaptive_agg": False}])
 def test_acting_form_without_grad_follows_theta_agg_through_training(rng, opts):
-    """Without grad (rollouts, evaluation) Eq. 2 runs as one matmul with a cached matrix: it must give
-    the training form's numbers, and see every optimiser step on theta_agg (in place, foreach Adam)."""
+    """Without grad (PPO's rollouts, evaluation) Eq. 2 runs as one matmul with a cached matrix: it must
+    give the training form's numbers, and see every optimiser step on theta_agg (in place, foreach Adam).
+    SAC's heads act with the training form itself."""
     k, d, n = 5, 3, 32
     head = make_head(k, d, 6, **opts)
     x = latent(rng.normal(size=(n, 6)), rng.uniform(-0.9, 0.9, size=(n, k, d)))

@@ -399,10 +399,11 @@ def test_the_numerics_generation_is_what_a_run_computes():
     assert numerics("multipolar", SUM_K_INNERMOST) == numerics("multipolar-fixed-agg", 64) == 3
     # generation 3 changed MULTIPOLAR's heads from K = 16 on only: the others compute generation 2's numbers
     assert {numerics("multipolar", SUM_K_INNERMOST - 1), numerics("rpl", 1), numerics("a2t", 64)} == {2}
-    # generation 4 changed MULTIPOLAR's SAC heads at every K; A2T's SAC head is as it was
-    assert {numerics(m, k, "sac") for m in ("multipolar", "rpl", "multipolar-no-aux-state") for k in (1, 4, 64)} \
-        == {NUMERICS} == {4}
-    assert numerics("a2t", 4, "sac") == 2
+    # generation 4 changed MULTIPOLAR's SAC heads from K = 2 on; at K = 1 (rpl) the numbers are the same,
+    # and A2T's SAC head is as it was
+    assert {numerics(m, k, "sac") for m in ("multipolar", "multipolar-no-aux-state", "multipolar-fixed-agg")
+            for k in (2, 4, 64)} == {NUMERICS} == {4}
+    assert numerics("rpl", 1, "sac") == numerics("multipolar", 1, "sac") == numerics("a2t", 4, "sac") == 2
 
 
 def test_a_damaged_finished_run_is_trained_again_not_kept(tmp_path):

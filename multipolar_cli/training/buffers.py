@@ -111,7 +111,8 @@ class SourcesReplayBuffer(_SharedToTorch, DictReplayBuffer):
             width = int(np.prod(space.shape))
             self._keys.append((key, slice(start, start + width), tuple(space.shape), np.dtype(space.dtype)))
             start += width
-        k = observation_space["sources"].shape[0] if "sources" in observation_space.spaces else 0
+        sources = observation_space.spaces.get("sources")
+        k = sources.shape[0] if sources is not None and len(sources.shape) == 2 else 0  # (K, D), as SourceActions
         self._dk = "sources" if k >= SUM_K_INNERMOST else None  # the key whose columns hold vec(A_t^T)
         # every key's dtype (`replay_buffer_class` picks this buffer only where they are one)
         dtype = np.result_type(*(space.dtype for space in observation_space.spaces.values()))

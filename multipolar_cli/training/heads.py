@@ -131,7 +131,8 @@ class MultipolarHead(TransferHead):
             # cost of the forms below; equal to them up to float32 rounding (the order of the sum)
             return th.addmm(self.residual(hs), a.flatten(1), self.agg_matrix())
         # SAC acts with the training form: its theta_agg changes with every gradient step, so M would be
-        # rebuilt for nearly every call
+        # rebuilt for nearly every call (the fixed-agg ablation's would not, but it keeps the one form,
+        # which its acting then matches bit for bit)
         f_agg = self.aggregate(a)
         if self.pre_tanh:
             f_agg = to_pre_tanh_(f_agg)

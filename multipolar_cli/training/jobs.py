@@ -578,7 +578,7 @@ RUN_KEYS = ("name", "env", "method", "k", "seed")
 # a run's results bit for bit (2: the acting form of Eq. 2 and of SAC's pre-squash clip, SAC's one-op
 # rescaling, sigmoid-form tanh in large source banks; 3: Eq. 2's training form summed over K innermost
 # from K = 16 on, `heads.SUM_K_INNERMOST`; 4: SAC's MULTIPOLAR heads act with the training form of Eq. 2,
-# not the cached matrix, at every K). A run records the generation of what it computes (`numerics`):
+# not the cached matrix, from K = 2 on). A run records the generation of what it computes (`numerics`):
 # plain `mlp` runs touch none of it and stay generation 1. Runs of different generations are not one
 # experiment; `report` says so.
 NUMERICS = 4
@@ -587,12 +587,15 @@ MAX_ERROR = 10_000  # characters of a failure's reason kept in status.json (read
 
 def numerics(method: str, k: int, algorithm: str = "ppo") -> int:
     """The numerics generation of a run of `method` with K = k sources, as it computes them: generation
-    3 changed only MULTIPOLAR's heads from K = SUM_K_INNERMOST on, 4 only their SAC runs (every K)."""
+    3 changed only MULTIPOLAR's heads from K = SUM_K_INNERMOST on, 4 only their SAC runs from K = 2 on.
+    (At K = 1 the matrix's sum is a θa plus exact zeros, the form's θa / 1: the same numbers. At K = 2
+    and 4 this host's runs also came out bitwise as before, a short sum in the same order and an exact
+    division; counted as 4 all the same, as another BLAS may sum the matrix's row otherwise.)"""
     if method == "mlp":
         return 1
     if METHODS[method][0] is not MultipolarHead:
         return 2
-    if algorithm == "sac":
+    if algorithm == "sac" and k >= 2:
         return 4
     return 3 if k >= SUM_K_INNERMOST else 2
 

@@ -107,6 +107,8 @@ def set_mode(module: nn.Module, mode: bool) -> None:
     switches its actor and critics (~40 modules) twice per env step, for acting and for its gradient
     step, which took ~2 % of a LunarLander step. The same flags; a class that overrides `train` gets
     its own call."""
+    if not isinstance(mode, bool):
+        raise ValueError("training mode is expected to be boolean")  # as nn.Module.train
     stack = [module]
     while stack:
         m = stack.pop()
