@@ -33,7 +33,7 @@ if __name__ == "__main__":
     pin_to_one_cpu(sys.argv)  # as throughput.py: before NumPy and torch start their threads
 
 import torch as th  # noqa: E402
-from throughput import LOCKSTEP, Lockstep, make_model  # noqa: E402
+from throughput import LOCKSTEP, Lockstep, describe_host, host_kernels, make_model  # noqa: E402
 
 from multipolar_cli.training.runner import set_threads  # noqa: E402
 
@@ -152,7 +152,8 @@ def main(argv: list[str] | None = None) -> int:
             if n == "policy.forward":
                 order += [m for m in names if m.startswith("  ")]
     print(f"{args.env}: us per vectorised step ({n_envs} envs; {vec_steps:,.0f} vectorised steps per model), "
-          f"{time.strftime('%Y-%m-%d %H:%M')}, load average {open('/proc/loadavg').read().split()[0]}")
+          f"{time.strftime('%Y-%m-%d %H:%M')}, load average {open('/proc/loadavg').read().split()[0]}\n"
+          f"{describe_host(host_kernels())}")
     print(f"{'component':<28}" + "".join(f"{t:>12}{'calls/step':>11}" for t in tags) + f"{'extra':>10}")
     for n in order:
         row, vals = f"{n:<28}", []

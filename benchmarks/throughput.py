@@ -455,8 +455,32 @@ def host_kernels() -> dict:
         import platform
 
         cpu = platform.processor() or platform.machine()
+    from threadpoolctl import threadpool_info
+
+    blas = next((i for i in threadpool_info() if i.get("user_api") == "blas" and "numpy" in i.get("filepath", "")),
+                None)
     return {"cpu": cpu, "numpy": np.__version__, "numpy_simd_tanh": numpy_has_simd_tanh(),
-            "torch": torch.__version__}
+            "torch": torch.__version__,
+            "numpy_blas": None if blas is None else f"{blas['internal_api']} {blas['version']}",
+            "numpy_blas_kernels": None if blas is None else blas.get("architecture"),
+            "blas_env": {v: os.environ[v] for v in BLAS_ENV if v in os.environ}}
+
+
+# the host may choose OpenBLAS's kernels in advance (some of ours do, for old OpenBLAS builds): the bank's
+# matmuls then run them, whatever this CPU could (AVX2 "Haswell" kernels on an AVX-512 CPU: 2.2x the bank's
+# layer time at Acrobot K = 16, 3.6x at K = 64, 2026-12-24)
+BLAS_ENV = ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE")
+
+
+def describe_host(host: dict) -> str:
+    """One line: the CPU, NumPy's BLAS and the kernels it runs (and who chose them), torch."""
+    blas = host.get("numpy_blas") or "no BLAS found"
+    if host.get("numpy_blas_kernels"):
+        blas += f" {host['numpy_blas_kernels']} kernels"
+    if host.get("blas_env"):
+        blas += " (set by " + ", ".join(f"{k}={v}" for k, v in host["blas_env"].items()) + ")"
+    return (f"{host['cpu']}; NumPy {host['numpy']} with {blas}, tanh SIMD "
+            f"{'yes' if host['numpy_simd_tanh'] else 'no'}; torch {host['torch']}")
 
 
 def verdict(r: dict) -> str:
@@ -519,8 +543,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\ntraining throughput: env steps per CPU second; ratio = plain CPU time / MULTIPOLAR CPU time for the "
           f"same steps,\nmedian over the interleaved pairs with its 95 % bootstrap CI{pooled} "
           f"(load average {results['host']['load_start']:.1f} -> {results['host']['load_end']:.1f}, "
-          f"{os.cpu_count()} CPUs)\n{results['host']['cpu']}; NumPy {results['host']['numpy']}, tanh SIMD "
-          f"{'yes' if results['host']['numpy_simd_tanh'] else 'no'}; torch {results['host']['torch']}")
+          f"{os.cpu_count()} CPUs)\n{describe_host(results['host'])}")
     print(f"{'env':<13}{'algo':<5}{'method':<12}{'K':>3}{'chunk':>7}{'pairs':>6}{'plain/s':>9}{'this/s':>9}"
           f"{'ratio':>7}{'95% CI':>15}{'goal':>6}  verdict")
     for r in results["training"]:

@@ -6,6 +6,9 @@ from __future__ import annotations
 import importlib.util
 import itertools
 import json
+import os
+import platform
+import subprocess
 import sys
 from pathlib import Path
 
@@ -104,3 +107,21 @@ def test_repeats_pool_fresh_processes_into_one_row(throughput, tmp_path):
     assert row["repeats"] == 2 and row["pairs"] == 6 and len(row["ratios"]) == 6 and len(row["runs"]) == 2
     assert row["ratio"] == pytest.approx(float(np.median(row["ratios"])))
     assert row["ci_low"] <= row["ratio"] <= row["ci_high"]
+
+
+@pytest.mark.skipif(platform.machine() != "x86_64" or " avx2" not in Path("/proc/cpuinfo").read_text(),
+                    reason="OpenBLAS's AVX2 kernels")
+def test_the_table_says_which_blas_kernels_ran_and_who_chose_them(throughput):
+    # the bank's speed depends on them, and a host may choose them in advance (this one's env may set
+    # OPENBLAS_CORETYPE): in a fresh process told to take the AVX2 ones, the header must say so
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); import json, throughput as t; h = t.host_kernels(); "
+            "print(json.dumps([h, t.describe_host(h)]))")
+    env = {**os.environ, "OPENBLAS_CORETYPE": "Haswell", "OPENBLAS_L2_SIZE": "256"}
+    out = subprocess.run([sys.executable, "-c", code, str(ROOT / "benchmarks")], env=env, capture_output=True,
+                         text=True, check=True, cwd=ROOT)
+    host, line = json.loads(out.stdout)
+    if host["numpy_blas"] is None or not host["numpy_blas"].startswith("openblas"):
+        pytest.skip("NumPy does not run OpenBLAS here")
+    assert host["numpy_blas_kernels"] == "Haswell"
+    assert host["blas_env"] == {"OPENBLAS_CORETYPE": "Haswell", "OPENBLAS_L2_SIZE": "256"}
+    assert "Haswell kernels (set by OPENBLAS_CORETYPE=Haswell, OPENBLAS_L2_SIZE=256)" in line
