@@ -447,6 +447,7 @@ def host_kernels() -> dict:
     """What decides the bank's kernels, so that a table says which machine it is from."""
     import torch
 
+    from multipolar_cli.training.jobs import numpy_blas_info
     from multipolar_cli.zoo.sources import numpy_has_simd_tanh
 
     try:
@@ -455,10 +456,7 @@ def host_kernels() -> dict:
         import platform
 
         cpu = platform.processor() or platform.machine()
-    from threadpoolctl import threadpool_info
-
-    blas = next((i for i in threadpool_info() if i.get("user_api") == "blas" and "numpy" in i.get("filepath", "")),
-                None)
+    blas = numpy_blas_info()
     return {"cpu": cpu, "numpy": np.__version__, "numpy_simd_tanh": numpy_has_simd_tanh(),
             "torch": torch.__version__,
             "numpy_blas": None if blas is None else f"{blas['internal_api']} {blas['version']}",

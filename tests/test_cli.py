@@ -87,6 +87,10 @@ def test_transfer_and_report_end_to_end(tiny_zoo, tmp_path):
                                              "theta_agg.json", "policy.safetensors"}
     cfg = json.loads((d / "config.json").read_text())
     assert cfg["method"] == "multipolar" and cfg["k"] == 4 and len(cfg["sources"]) == 4
+    # the kernels the bank's matmuls ran (they round by them): the workers' are this process's, same env
+    from multipolar_cli.training.jobs import numpy_blas
+
+    assert cfg["versions"]["numpy_blas"] == numpy_blas() != "unknown"
     assert json.loads((d / "status.json").read_text())["status"] == "done"
     lines = (d / "episodes.csv").read_text().splitlines()
     assert lines[0] == "timestep,env,return,length" and len(lines) > 5

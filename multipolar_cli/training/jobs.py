@@ -430,7 +430,28 @@ def make_transfer_job(family: EnvFamily, target: Instance, method: str, seed: in
 
 def _versions() -> dict[str, str]:
     return {"multipolar": __version__, "stable_baselines3": stable_baselines3.__version__,
-            "torch": th.__version__, "numpy": np.__version__, "python": platform.python_version()}
+            "torch": th.__version__, "numpy": np.__version__, "python": platform.python_version(),
+            "numpy_blas": numpy_blas()}
+
+
+def numpy_blas_info() -> dict | None:
+    """threadpoolctl's record of the BLAS NumPy loaded (its "architecture": the kernels it runs), or None."""
+    from threadpoolctl import threadpool_info
+
+    return next((i for i in threadpool_info() if i.get("user_api") == "blas" and "numpy" in i.get("filepath", "")),
+                None)
+
+
+def numpy_blas() -> str:
+    """NumPy's BLAS and the kernels it runs, e.g. "openblas 0.3.31 SkylakeX": the source bank's matmuls
+    round by them (a continuous source's actions move by ~1e-7 between kernel sets), and a host can
+    choose them in advance (OPENBLAS_CORETYPE, said here when set)."""
+    blas = numpy_blas_info()
+    if blas is None:
+        return "unknown"
+    text = " ".join(str(x) for x in (blas.get("internal_api"), blas.get("version"), blas.get("architecture")) if x)
+    coretype = os.environ.get("OPENBLAS_CORETYPE")
+    return f"{text} (OPENBLAS_CORETYPE={coretype})" if coretype and blas.get("internal_api") == "openblas" else text
 
 
 def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
