@@ -40,6 +40,10 @@ transfer` builds it. Source policies are random MLPs of the zoo's architecture, 
 statistics where the env's preset normalises (as the zoo's): speed does not depend on their skill.
 `--sb3-default` adds plain PPO/SAC with SB3's own default optimizer settings against the reference.
 
+NumPy's BLAS kernels set the source bank's speed, and a host may choose them in advance
+(OPENBLAS_CORETYPE): the header names them and who chose them. To measure NumPy as it ships on such a
+host, unset the variables in this command alone: `env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE ...`.
+
 Acting: deterministic actions of a target (`Target.act`: its normalisation, the K sources, the
 policy) against a plain MLP target of the same size through the same `Target.act`, for a batch of
 1 and of 1,024 raw observations; also interleaved pairs of CPU-timed blocks, median ratio and CI.
@@ -465,8 +469,8 @@ def host_kernels() -> dict:
 
 
 # the host may choose OpenBLAS's kernels in advance (some of ours do, for old OpenBLAS builds): the bank's
-# matmuls then run them, whatever this CPU could (AVX2 "Haswell" kernels on an AVX-512 CPU: 2.2x the bank's
-# layer time at Acrobot K = 16, 3.6x at K = 64, 2026-12-24)
+# matmuls then run them, whatever this CPU could (AVX2 "Haswell" kernels on an AVX-512 CPU: 2.2x the time of
+# the bank's 64x64 layer at Acrobot K = 16 and 64, 2026-12-24)
 BLAS_ENV = ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE")
 
 
