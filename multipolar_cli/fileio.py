@@ -143,7 +143,12 @@ def small_json(path: Path) -> Any:
 
 def owner_gone(folder: Path) -> bool:
     """True when the process that made `folder` (its owner.json) has ended on this machine."""
-    owner = small_json(folder / OWNER_FILE)
+    return record_gone(small_json(folder / OWNER_FILE))
+
+
+def record_gone(owner: Any) -> bool:
+    """True when the process an owner record (`owner_record`) names has ended on this machine; False
+    while it runs, and for a record of another host or none we can read."""
     if not isinstance(owner, dict):
         return False  # made elsewhere or by an older version: only `multipolar clean` decides
     if owner.get("host") != socket.gethostname():
@@ -156,15 +161,35 @@ def owner_gone(folder: Path) -> bool:
     return owner.get("start") is not None and _start_time(pid) not in (None, owner["start"])
 
 
+CLAIM_STALE_SECONDS = 300.0  # another host's claim not refreshed for this long: its process is gone
+
+
+def claim_holder(path: Path) -> dict | None:
+    """The owner record of a live claim file (`training.claims`; {} while it is being written), or None
+    when there is none or its process is gone: ended on this machine, or, on another host (whose
+    processes we cannot see), not refreshed for CLAIM_STALE_SECONDS."""
+    try:
+        mtime = path.stat().st_mtime
+    except FileNotFoundError:
+        return None
+    rec = small_json(path)
+    rec = rec if isinstance(rec, dict) else {}
+    if rec.get("host") == socket.gethostname() and rec.get("boot") == _boot_id():
+        return None if record_gone(rec) else rec
+    return rec if time.time() - mtime < CLAIM_STALE_SECONDS else None
+
+
 # the names fileio gives temp files and staging folders (tempfile's 8 random characters) and that run
 # folders take while unfinished or being replaced: `clean` touches nothing else
 _TEMP_NAME = re.compile(r"\..+\.[a-z0-9_]{8}\.tmp")
 _PARTIAL_NAME = re.compile(r"\.partial-(replaced-)?[0-9a-f]{8}$")
+_CLAIM_NAME = re.compile(r"\..+\.claim")
 
 
 def leftovers(root: Path, failed_too: bool = True) -> list[Path]:
     """Under `root`: `.partial-*` folders whose process ended (and, with `failed_too`, failed runs kept
-    for inspection), and temp files of interrupted atomic writes older than an hour."""
+    for inspection), temp files of interrupted atomic writes older than an hour, and run claims whose
+    process is gone."""
     found: list[Path] = []
     if not root.is_dir():
         return found
@@ -188,6 +213,10 @@ def leftovers(root: Path, failed_too: bool = True) -> list[Path]:
         for f in filenames:
             p = Path(dirpath) / f
             if _TEMP_NAME.fullmatch(f) and _older_than(p, now, STALE_TMP_SECONDS):
+                found.append(p)
+            elif _CLAIM_NAME.fullmatch(f) and claim_holder(p) is None:
+                found.append(p)
+            elif f.endswith(".claim.takeover") and _older_than(p, now, STALE_TMP_SECONDS):
                 found.append(p)
     return sorted(found)
 

@@ -219,3 +219,30 @@ def test_an_address_where_nothing_answers_is_one_line_at_once(tiny_zoo, tmp_path
     assert proc.stderr.strip() == f"error: --address 127.0.0.1:{port}: nothing answers there (Connection refused): " \
         "start the cluster's head with `ray start --head`, or give its address (HOST:6379 by default)", proc.stderr
     assert not (tmp_path / "r").exists()
+
+
+def test_a_run_another_process_trains_is_left_to_it_until_it_stops(tiny_zoo, cluster, tmp_path):
+    from tests.test_claims import hold
+
+    runs, release = tmp_path / "runs", tmp_path / "release"
+    held, free = plan(tiny_zoo, runs, [1, 2])
+    holder = hold(runs, held.name, release, "release")  # a live process on this machine claims the first run
+    log, result = io.StringIO(), {}
+    driver = threading.Thread(target=lambda: result.update(
+        out=ray_backend.run_jobs([held, free], console=Console(file=log, width=300))))
+    driver.start()
+    deadline = time.monotonic() + 300
+    while not ((runs / free.name / "status.json").is_file() and f"waiting {held.name}" in log.getvalue()):
+        assert time.monotonic() < deadline and driver.is_alive(), log.getvalue()
+        time.sleep(0.1)
+    time.sleep(1.5)
+    assert driver.is_alive() and not (runs / held.name).exists()  # it waits for the holder
+    assert f"pid {holder.pid} on " in log.getvalue()
+    release.touch()  # the holder ends without the run: the driver takes it
+    holder.wait(timeout=30)
+    driver.join(timeout=300)
+    assert not driver.is_alive()
+    out = {o.label: o for o in result["out"]}
+    assert all(o.ok and not o.result["skipped"] for o in out.values()), out
+    assert (runs / held.name / "policy.safetensors").is_file()
+    assert not list(runs.glob(".*claim*"))

@@ -18,7 +18,8 @@ def clean(
     keep_failed: Annotated[bool, typer.Option("--keep-failed", help="Keep failed runs' folders.")] = False,
 ) -> None:
     """Remove what interrupted work left: unfinished `.partial-*` run folders of ended processes,
-    failed runs kept for inspection, and temp files of interrupted writes (older than an hour).
+    failed runs kept for inspection, temp files of interrupted writes (older than an hour), and the
+    claims on runs (`.<run>.claim`) of processes that ended.
 
     Example: multipolar clean runs zoo --dry-run
     """

@@ -224,9 +224,11 @@ def _clean_debris(runs: Path) -> None:
     from multipolar_cli.fileio import leftovers, remove
 
     debris = leftovers(runs, failed_too=False)
+    folders = sum(p.is_dir() for p in debris)  # (the rest: temp files, and claims, which go unsaid)
     if debris:
         remove(debris)
-        err.print(f"removed {len(debris)} unfinished run folder(s) left by killed processes", highlight=False)
+    if folders:
+        err.print(f"removed {folders} unfinished run folder(s) left by killed processes", highlight=False)
 
 
 @app.command("sweep")

@@ -31,6 +31,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 from torch import nn
 
 from multipolar_cli import __version__
+from multipolar_cli.training import claims
 from multipolar_cli.training.buffers import SourcesRolloutBuffer, replay_buffer_class
 from multipolar_cli.training.callbacks import (Diverged, EpisodeLog, FiniteWeights, Progress, ProgressFn, Snapshots,
                                                nonfinite_parameters)
@@ -459,27 +460,42 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
     complete. A failed run leaves its partial folder, status "failed", for inspection
     (`multipolar clean` removes it)."""
     final_dir = Path(job.runs) / job.name
-    done = completed_run(final_dir)
-    if done is not None and not job.overwrite:  # the name covers everything that determines the run
-        report(done.get("timesteps", 0), done.get("final_return"))
-        return {"name": job.name, "path": str(final_dir), "final_return": done.get("final_return"), "skipped": True}
-    # a folder of its own: two processes given the same run never write into each other's files
-    work = partial_path(Path(job.runs), job.name)
-    try:
-        _make_partial(work)
-        status = train_into(job, work, report)
-    except KeyboardInterrupt:  # the user stopped it: nothing to inspect, nothing left behind
-        shutil.rmtree(work, ignore_errors=True)
-        raise
-    except BaseException:
-        status = small_json(work / "status.json")
-        if isinstance(status, dict) and status.get("status") == "failed":
-            remove(failed_attempts(Path(job.runs), job.name, keep=work))  # the newest failure is the one to read
-        else:  # its failure could not be written (a full disk): no record, and the older ones stay
+    kept = _kept(job, final_dir, report)
+    if kept is not None:
+        return kept
+    # one process per run (another sweep into the same folder leaves it to us, `claims`)
+    claim = claims.take(job.runs, job.name)
+    if claim is None:
+        raise claims.RunBusy(job.name, claims.holder(job.runs, job.name) or "another process")
+    with claim:
+        kept = _kept(job, final_dir, report)  # finished by the holder we waited for
+        if kept is not None:
+            return kept
+        # a folder of its own: two processes given the same run never write into each other's files
+        work = partial_path(Path(job.runs), job.name)
+        try:
+            _make_partial(work)
+            status = train_into(job, work, report)
+        except KeyboardInterrupt:  # the user stopped it: nothing to inspect, nothing left behind
             shutil.rmtree(work, ignore_errors=True)
-        raise
-    kept = not install_run(work, final_dir, job.overwrite)
+            raise
+        except BaseException:
+            status = small_json(work / "status.json")
+            if isinstance(status, dict) and status.get("status") == "failed":
+                remove(failed_attempts(Path(job.runs), job.name, keep=work))  # the newest failure is the one to read
+            else:  # its failure could not be written (a full disk): no record, and the older ones stay
+                shutil.rmtree(work, ignore_errors=True)
+            raise
+        kept = not install_run(work, final_dir, job.overwrite)
     return {"name": job.name, "path": str(final_dir), "final_return": status["final_return"], "skipped": kept}
+
+
+def _kept(job: TransferJob, final_dir: Path, report: ProgressFn) -> dict[str, Any] | None:
+    done = completed_run(final_dir)
+    if done is None or job.overwrite:  # the name covers everything that determines the run
+        return None
+    report(done.get("timesteps", 0), done.get("final_return"))
+    return {"name": job.name, "path": str(final_dir), "final_return": done.get("final_return"), "skipped": True}
 
 
 def partial_path(runs: Path, name: str) -> Path:

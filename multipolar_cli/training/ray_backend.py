@@ -10,6 +10,8 @@ per job out, the same run folders. Nothing needs a shared filesystem:
 - a task trains into a folder of its own on its worker (`jobs.train_into`) and returns the run's files
   as bytes; the driver writes them into a `.partial-*` folder and renames it into place (`install_run`),
   so a run folder appears complete or not at all, and only on the driver's machine;
+- the driver claims a run while its task is in flight (`claims`), so two commands training into one runs
+  folder split its runs; it submits only as many tasks as the cluster can run at once;
 - runs already complete are skipped, so a rerun resumes; a task whose worker dies is retried
   (`max_retries`, bounded), ordinary errors are not (they are deterministic): the run is reported
   failed with its reason, and the other runs go on.
@@ -25,6 +27,7 @@ import shutil
 import signal
 import tempfile
 import threading
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -33,6 +36,7 @@ from rich.console import Console
 
 from multipolar_cli import __version__
 from multipolar_cli.errors import UserError
+from multipolar_cli.training import claims
 from multipolar_cli.training.runner import Outcome, RunsView, _announce
 
 MAX_RETRIES = 2  # re-runs of a task whose worker process died (a crash is not retried forever)
@@ -284,12 +288,43 @@ def run_jobs(jobs: Sequence[Any], workers: int | None = None, threads: int = 1, 
                                              name="multipolar-run")
         queue = [i for i in todo if i in payloads]
         pending: dict[Any, int] = {}
+        # the driver claims each run while its task is in flight (`claims`: another command training into
+        # the same runs folder leaves it alone), so it submits no more tasks than can run at once
+        held: dict[int, claims.Claim] = {}
+        waiting: list[int] = []
+        looked = 0.0
         try:
-            while queue or pending:
-                while queue and (workers is None or len(pending) < workers):
+            while queue or pending or waiting:
+                if waiting and time.monotonic() - looked > claims.POLL_SECONDS:
+                    looked = time.monotonic()
+                    free = [i for i in waiting if claims.holder(jobs[i].runs, jobs[i].name) is None]
+                    queue += free
+                    waiting = [i for i in waiting if i not in free]
+                while queue and len(pending) < (workers or at_once):
                     i = queue.pop(0)
+                    done = None if jobs[i].overwrite else completed_run(Path(jobs[i].runs) / jobs[i].name)
+                    claim = None if done is not None else claims.take(jobs[i].runs, jobs[i].name)
+                    if done is None and claim is None:
+                        waiting.append(i)
+                        view.waiting(i, claims.holder(jobs[i].runs, jobs[i].name) or "another process")
+                        continue
+                    if claim is not None:
+                        done = None if jobs[i].overwrite else completed_run(Path(jobs[i].runs) / jobs[i].name)
+                    if done is not None:  # finished by the process we waited for
+                        if claim is not None:
+                            claim.release()
+                        outcomes[i] = Outcome(jobs[i].label, True, {
+                            "name": jobs[i].name, "path": str(Path(jobs[i].runs) / jobs[i].name),
+                            "final_return": done.get("final_return"), "skipped": True})
+                        view.finished(i, outcomes[i])
+                        continue
+                    held[i] = claim
                     pending[task.remote(i, jobs[i], payloads[i], tracker, threads, __version__)] = i
-                ready, _ = ray.wait(list(pending), num_returns=len(pending), timeout=0.25)
+                if pending:
+                    ready, _ = ray.wait(list(pending), num_returns=len(pending), timeout=0.25)
+                else:
+                    ready = []
+                    time.sleep(0.25)
                 for index, (pid, steps, ret) in ray.get(tracker.drain.remote()).items():
                     view.report(index, pid, steps, ret)
                 for ref in ready:
@@ -298,6 +333,8 @@ def run_jobs(jobs: Sequence[Any], workers: int | None = None, threads: int = 1, 
                         outcomes[i] = _install(jobs[i], ray.get(ref))
                     except ray.exceptions.RayError as e:  # e.g. the worker died more often than we retry
                         outcomes[i] = Outcome(jobs[i].label, False, error=_lost(ray, e, max_retries))
+                    finally:
+                        held.pop(i).release()
                     view.finished(i, outcomes[i])
                 view.refresh()
         except BaseException:  # Ctrl-C / SIGTERM: stop the tasks; no run folder was started on this side
@@ -305,6 +342,8 @@ def run_jobs(jobs: Sequence[Any], workers: int | None = None, threads: int = 1, 
                 ray.cancel(ref, force=True)
             raise
         finally:
+            for c in held.values():
+                c.release()
             view.close()
             ray.kill(tracker)
     finally:

@@ -21,6 +21,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 
 from multipolar_cli.errors import UserError
+from multipolar_cli.training.claims import RunBusy, wait_any
 
 
 @dataclass
@@ -128,6 +129,7 @@ class RunsView:
         self.steps: dict[int, int] = {}
         self.pids: dict[int, int] = {}
         self.ended: set[int] = set()
+        self.waited: set[int] = set()  # runs another process was training when we came to them
         self.done = self.failed = 0
         self.n = len(todo)
         self.bars: dict[int, TaskID] = {}
@@ -144,6 +146,8 @@ class RunsView:
 
     def _summary(self, speed: float | None) -> str:
         text = f"runs {self.done}/{self.n} done, {len(self.pids)} running, {self.failed} failed"
+        if waiting := len(self.waited - self.ended):
+            text += f", {waiting} trained elsewhere"
         if not speed:
             return text
         left = max(0, sum(self.total.values()) - sum(self.steps.values())) / speed
@@ -165,6 +169,19 @@ class RunsView:
                 ret = "-" if mean_return is None else f"{mean_return:,.1f}"
                 self.progress.update(self.bars[index], completed=self.steps[index],
                                      info=f"{self.steps[index]:,}/{self.total[index]:,} steps, return {ret}")
+
+    def waiting(self, index: int, holder: str) -> None:
+        """Run `index` is being trained by another process: it is not running here (said once)."""
+        with self._lock:
+            self.pids.pop(index, None)
+            self.steps.pop(index, None)
+            if self.progress is not None and index in self.bars:
+                self.progress.remove_task(self.bars.pop(index))
+            if index not in self.waited:
+                self.waited.add(index)
+                self.console.print(f"[yellow]waiting[/yellow] {escape(self.jobs[index].label)}: {escape(holder)} is "
+                                   "training it (in the same runs folder); it is taken here only if that stops",
+                                   highlight=False)
 
     def running(self) -> dict[int, int]:
         """{job index: its worker's pid} of the runs that have reported and not finished."""
@@ -237,10 +254,12 @@ POOL_RESTARTS = 2  # times a run may be in flight when its pool breaks and still
 
 
 def _pool_round(ctx: Any, q: Any, threads: int, workers: int, jobs: Sequence[Any], pending: list[int],
-                outcomes: list[Outcome | None], view: RunsView) -> set[int] | None:
+                outcomes: list[Outcome | None], view: RunsView, busy: set[int]) -> set[int] | None:
     """Run the `pending` jobs in one process pool, filling in their outcomes. None if all ran; if the pool
     broke (a worker died), which leaves the outcomes of the runs it was doing or had not started None,
-    the pids of the workers that died on their own (the pool then terminates the others: SIGTERM)."""
+    the pids of the workers that died on their own (the pool then terminates the others: SIGTERM).
+    `busy` is set to the runs another process was training (their outcomes stay None)."""
+    busy.clear()
     pool = ProcessPoolExecutor(max_workers=min(workers, len(pending)), mp_context=ctx,
                                initializer=_worker_init, initargs=(q, threads, os.getpid()))
     broken = False
@@ -252,6 +271,10 @@ def _pool_round(ctx: Any, q: Any, threads: int, workers: int, jobs: Sequence[Any
                 outcomes[i] = Outcome(jobs[i].label, True, fut.result())
             except BrokenProcessPool:
                 broken = True
+                continue
+            except RunBusy as e:
+                busy.add(i)
+                view.waiting(i, e.holder)
                 continue
             except Exception as e:  # noqa: BLE001 - (a stop of every run is raised: the others are stopped below)
                 outcomes[i] = _failure(jobs[i].label, e, outcomes)
@@ -297,14 +320,25 @@ def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: C
                 view.report(i, pid, steps, mean_return)
                 view.refresh()
 
-            for i, job in enumerate(jobs):
-                try:
-                    outcomes[i] = Outcome(job.label, True, execute(job, lambda s, r, i=i: update(i, s, r)))
-                except Exception as e:  # noqa: BLE001 - one failing run must not stop a sweep
-                    outcomes[i] = _failure(job.label, e, outcomes)
-                    if not isinstance(e, UserError):
-                        console.print(traceback.format_exc(), style="dim")
-                view.finished(i, outcomes[i])
+            pending = list(range(len(jobs)))
+            while pending:
+                busy = []
+                for i in pending:
+                    job = jobs[i]
+                    try:
+                        outcomes[i] = Outcome(job.label, True, execute(job, lambda s, r, i=i: update(i, s, r)))
+                    except RunBusy as e:  # another process trains it: the others first, then wait for it
+                        busy.append(i)
+                        view.waiting(i, e.holder)
+                        continue
+                    except Exception as e:  # noqa: BLE001 - one failing run must not stop a sweep
+                        outcomes[i] = _failure(job.label, e, outcomes)
+                        if not isinstance(e, UserError):
+                            console.print(traceback.format_exc(), style="dim")
+                    view.finished(i, outcomes[i])
+                if busy:
+                    wait_any((jobs[i].runs, jobs[i].name) for i in busy)
+                pending = busy
         else:
             for var in THREAD_VARS:  # children read these when their BLAS loads, before our initializer
                 os.environ[var] = str(threads)
@@ -326,11 +360,16 @@ def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: C
                 # a worker that dies (killed, out of memory) breaks the whole pool: the unfinished runs go to
                 # a new pool; a run that was in flight at POOL_RESTARTS + 1 breaks fails (as Ray's retries)
                 deaths = [0] * len(jobs)
+                busy: set[int] = set()
                 while pending := [i for i, o in enumerate(outcomes) if o is None]:
                     before = view.running()
-                    dead = _pool_round(ctx, q, threads, workers, jobs, pending, outcomes, view)
+                    dead = _pool_round(ctx, q, threads, workers, jobs, pending, outcomes, view, busy)
                     if dead is None:
-                        break
+                        if not busy:
+                            break
+                        # only runs that other processes train are left: a new pool once one is free
+                        wait_any((jobs[i].runs, jobs[i].name) for i in busy)
+                        continue
                     time.sleep(0.5)  # the drain thread's last reports of the dead pool (it polls every 0.2 s)
                     # the runs of the workers that died; else those that started in that pool; else the first
                     now = {i: pid for i, pid in view.running().items() if outcomes[i] is None}
