@@ -107,6 +107,7 @@ def test_two_commands_into_one_runs_folder_train_each_run_once(tiny_zoo, tmp_pat
     assert a["done"] and b["done"], (a, b)  # both did some of the work
     assert set(a["kept"]) <= set(b["done"]) and set(b["kept"]) <= set(a["done"])
     assert not list(runs.glob(".*claim*"))  # released, every one
+    assert "restarted" not in log_a.read_text() + log_b.read_text()  # a run left to the other is no restart
 
 
 def test_a_run_a_live_process_holds_is_waited_for_and_taken_if_it_stops(tiny_zoo, tmp_path):

@@ -299,6 +299,7 @@ def run_jobs(jobs: Sequence[Any], workers: int | None = None, threads: int = 1, 
                     looked = time.monotonic()
                     free = [i for i in waiting if claims.holder(jobs[i].runs, jobs[i].name) is None]
                     queue += free
+                    view.resume(free)
                     waiting = [i for i in waiting if i not in free]
                 while queue and len(pending) < (workers or at_once):
                     i = queue.pop(0)

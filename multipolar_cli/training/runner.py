@@ -130,6 +130,7 @@ class RunsView:
         self.pids: dict[int, int] = {}
         self.ended: set[int] = set()
         self.waited: set[int] = set()  # runs another process was training when we came to them
+        self.parked: set[int] = set()  # ... and that are not yet tried again
         self.done = self.failed = 0
         self.n = len(todo)
         self.bars: dict[int, TaskID] = {}
@@ -155,7 +156,7 @@ class RunsView:
 
     def report(self, index: int, pid: int, steps: int, mean_return: float | None) -> None:
         with self._lock:
-            if index not in self.total or index in self.ended:  # a last report that raced the result
+            if index not in self.total or index in self.ended or index in self.parked:  # (raced the result)
                 return
             old = self.pids.get(index)
             if old is not None and old != pid:
@@ -171,8 +172,10 @@ class RunsView:
                                      info=f"{self.steps[index]:,}/{self.total[index]:,} steps, return {ret}")
 
     def waiting(self, index: int, holder: str) -> None:
-        """Run `index` is being trained by another process: it is not running here (said once)."""
+        """Run `index` is being trained by another process: not running here (said once) until `resume`.
+        (A pool worker's "started" report may come after this: it is dropped.)"""
         with self._lock:
+            self.parked.add(index)
             self.pids.pop(index, None)
             self.steps.pop(index, None)
             if self.progress is not None and index in self.bars:
@@ -182,6 +185,10 @@ class RunsView:
                 self.console.print(f"[yellow]waiting[/yellow] {escape(self.jobs[index].label)}: {escape(holder)} is "
                                    "training it (in the same runs folder); it is taken here only if that stops",
                                    highlight=False)
+
+    def resume(self, indices: Sequence[int]) -> None:
+        with self._lock:
+            self.parked.difference_update(indices)
 
     def running(self) -> dict[int, int]:
         """{job index: its worker's pid} of the runs that have reported and not finished."""
@@ -338,6 +345,7 @@ def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: C
                     view.finished(i, outcomes[i])
                 if busy:
                     wait_any((jobs[i].runs, jobs[i].name) for i in busy)
+                    view.resume(busy)
                 pending = busy
         else:
             for var in THREAD_VARS:  # children read these when their BLAS loads, before our initializer
@@ -369,6 +377,8 @@ def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: C
                             break
                         # only runs that other processes train are left: a new pool once one is free
                         wait_any((jobs[i].runs, jobs[i].name) for i in busy)
+                        time.sleep(0.5)  # (the drain thread's last reports of the old pool: dropped)
+                        view.resume(sorted(busy))
                         continue
                     time.sleep(0.5)  # the drain thread's last reports of the dead pool (it polls every 0.2 s)
                     # the runs of the workers that died; else those that started in that pool; else the first
