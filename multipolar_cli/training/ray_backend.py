@@ -289,10 +289,10 @@ def run_jobs(jobs: Sequence[Any], workers: int | None = None, threads: int = 1, 
         queue = [i for i in todo if i in payloads]
         pending: dict[Any, int] = {}
         # the driver claims each run while its task is in flight (`claims`: another command training into
-        # the same runs folder leaves it alone), so it submits no more tasks than can run at once
+        # the same runs folder leaves it alone), so it submits no more tasks than the cluster's CPUs can run
         held: dict[int, claims.Claim] = {}
         waiting: list[int] = []
-        looked = 0.0
+        looked = sized = 0.0
         try:
             while queue or pending or waiting:
                 if waiting and time.monotonic() - looked > claims.POLL_SECONDS:
@@ -301,6 +301,9 @@ def run_jobs(jobs: Sequence[Any], workers: int | None = None, threads: int = 1, 
                     queue += free
                     view.resume(free)
                     waiting = [i for i in waiting if i not in free]
+                if workers is None and time.monotonic() - sized > 10.0:  # (nodes join and leave)
+                    sized = time.monotonic()
+                    at_once = max(1, int(ray.cluster_resources().get("CPU", 0) // cpus))
                 while queue and len(pending) < (workers or at_once):
                     i = queue.pop(0)
                     done = None if jobs[i].overwrite else completed_run(Path(jobs[i].runs) / jobs[i].name)
