@@ -91,7 +91,22 @@ STALE_TMP_SECONDS = 3600  # a temp file this old is no write in progress
 
 
 def owner_record() -> dict[str, Any]:
-    return {"pid": os.getpid(), "host": socket.gethostname(), "boot": _boot_id(), "start": _start_time(os.getpid())}
+    return {"pid": os.getpid(), "host": socket.gethostname(), "boot": _boot_id(), "start": _start_time(os.getpid()),
+            "pidns": _pid_namespace()}
+
+
+def _pid_namespace() -> str | None:
+    """This process's pid namespace: containers on one machine may share its hostname and boot id, and
+    not see each other's pids."""
+    try:
+        return os.readlink("/proc/self/ns/pid")
+    except OSError:
+        return None
+
+
+def _here(owner: dict) -> bool:
+    """An owner record of this machine (this boot or an earlier one), in a pid namespace this process sees."""
+    return owner.get("host") == socket.gethostname() and owner.get("pidns", _pid_namespace()) == _pid_namespace()
 
 
 def _start_time(pid: int) -> int | None:
@@ -151,7 +166,7 @@ def record_gone(owner: Any) -> bool:
     while it runs, and for a record of another host or none we can read."""
     if not isinstance(owner, dict):
         return False  # made elsewhere or by an older version: only `multipolar clean` decides
-    if owner.get("host") != socket.gethostname():
+    if not _here(owner):
         return False
     pid = owner.get("pid", 0)
     if not isinstance(pid, int) or isinstance(pid, bool) or not 0 < pid < 2**31:
@@ -164,32 +179,33 @@ def record_gone(owner: Any) -> bool:
 CLAIM_STALE_SECONDS = 300.0  # another host's claim not refreshed for this long: its process is gone
 
 
-def claim_holder(path: Path) -> dict | None:
-    """The owner record of a live claim file (`training.claims`; {} while it is being written), or None
-    when there is none or its process is gone: ended on this machine, or, on another host (whose
-    processes we cannot see), not refreshed for CLAIM_STALE_SECONDS."""
+def claim_holder(path: Path, stale_after: float = CLAIM_STALE_SECONDS) -> dict | None:
+    """The owner record of a live claim file (`training.claims`; {} if unreadable), or None when there is
+    none or its process is gone: ended on this machine, or, on another host (whose processes we cannot
+    see), not refreshed for `stale_after` seconds."""
     try:
         mtime = path.stat().st_mtime
-    except FileNotFoundError:
-        return None
+    except OSError as e:
+        if e.errno in (errno.ENOENT, errno.ESTALE):  # (ESTALE: replaced on an NFS server meanwhile)
+            return None
+        raise
     rec = small_json(path)
     rec = rec if isinstance(rec, dict) else {}
-    if rec.get("host") == socket.gethostname() and rec.get("boot") == _boot_id():
+    if _here(rec):
         return None if record_gone(rec) else rec
-    return rec if time.time() - mtime < CLAIM_STALE_SECONDS else None
+    return rec if time.time() - mtime < stale_after else None
 
 
 # the names fileio gives temp files and staging folders (tempfile's 8 random characters) and that run
 # folders take while unfinished or being replaced: `clean` touches nothing else
 _TEMP_NAME = re.compile(r"\..+\.[a-z0-9_]{8}\.tmp")
 _PARTIAL_NAME = re.compile(r"\.partial-(replaced-)?[0-9a-f]{8}$")
-_CLAIM_NAME = re.compile(r"\..+\.claim")
 
 
 def leftovers(root: Path, failed_too: bool = True) -> list[Path]:
     """Under `root`: `.partial-*` folders whose process ended (and, with `failed_too`, failed runs kept
-    for inspection), temp files of interrupted atomic writes older than an hour, and run claims whose
-    process is gone."""
+    for inspection), and temp files of interrupted atomic writes older than an hour. (Not run claims:
+    `training.claims.stale` lists those, and only a takeover may remove one.)"""
     found: list[Path] = []
     if not root.is_dir():
         return found
@@ -213,8 +229,6 @@ def leftovers(root: Path, failed_too: bool = True) -> list[Path]:
         for f in filenames:
             p = Path(dirpath) / f
             if _TEMP_NAME.fullmatch(f) and _older_than(p, now, STALE_TMP_SECONDS):
-                found.append(p)
-            elif _CLAIM_NAME.fullmatch(f) and claim_holder(p) is None:
                 found.append(p)
             elif f.endswith(".claim.takeover") and _older_than(p, now, STALE_TMP_SECONDS):
                 found.append(p)

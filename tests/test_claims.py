@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import socket
 import subprocess
 import sys
@@ -34,15 +35,19 @@ if sys.argv[4] == "release":
 os._exit(0)
 """
 
-# argv[3] processes race to claim run argv[2] in argv[1] at the same moment (after file argv[4] appears)
+# racers for run argv[2] in argv[1]: each says it is ready, claims the run once file argv[3] exists,
+# says whether it got it, and holds it until file argv[4] exists
 RACER = """
-import sys, time, pathlib
+import os, sys, time, pathlib
 from multipolar_cli.training import claims
+print("ready", flush=True)
 while not pathlib.Path(sys.argv[3]).exists():
-    time.sleep(0.001)
+    time.sleep(0.005)
 c = claims.take(sys.argv[1], sys.argv[2])
 print("won" if c is not None else "lost", flush=True)
-time.sleep(1.0)  # hold it while the others try
+while not pathlib.Path(sys.argv[4]).exists():
+    time.sleep(0.05)
+os._exit(0)
 """
 
 
@@ -137,15 +142,17 @@ def test_claims_of_ended_processes_are_stale_and_cleaned_up(tiny_zoo, tmp_path):
     dead.wait(timeout=30)
     claim = claims.claim_path(runs, name)
     assert claim.is_file() and claims.holder(runs, name) is None
-    assert claim in leftovers(runs)  # `multipolar clean` would remove it
+    assert claims.stale(runs) == [claim]  # `multipolar clean` removes it
+    assert claim not in leftovers(runs)  # (not the clean-up before a command: only a takeover removes one)
     # another host's claim: live while refreshed, stale once older than CLAIM_STALE_SECONDS
     away = claims.claim_path(runs, "away")
-    away.write_text(json.dumps({"pid": 1, "host": "elsewhere.example", "boot": "x", "start": 1, "token": "t"}))
+    away.write_text(json.dumps({"pid": 1, "host": "elsewhere.example", "boot": "x", "start": 1, "token": "t",
+                                "run": "away"}))
     assert claims.holder(runs, "away") == "pid 1 on elsewhere.example"
-    assert away not in leftovers(runs)
+    assert away not in claims.stale(runs)
     old = time.time() - CLAIM_STALE_SECONDS - 5
     os.utime(away, (old, old))
-    assert claims.holder(runs, "away") is None and away in leftovers(runs)
+    assert claims.holder(runs, "away") is None and away in claims.stale(runs)
     proc = run_cli("clean", str(runs))
     assert proc.returncode == 0, proc.stderr
     assert not claim.exists() and not away.exists()
@@ -156,7 +163,7 @@ def test_claims_of_ended_processes_are_stale_and_cleaned_up(tiny_zoo, tmp_path):
 
 
 def test_of_processes_racing_for_one_claim_exactly_one_wins(tmp_path):
-    runs, go = tmp_path / "runs", tmp_path / "go"
+    runs, go, end = tmp_path / "runs", tmp_path / "go", tmp_path / "end"
     runs.mkdir()
     for stale in (False, True):  # a free run, then one whose claim a dead process left
         if stale:
@@ -165,13 +172,39 @@ def test_of_processes_racing_for_one_claim_exactly_one_wins(tmp_path):
             hold(runs, "r", release, "die").wait(timeout=30)
             assert claims.claim_path(runs, "r").is_file()
         go.unlink(missing_ok=True)
-        racers = [subprocess.Popen([sys.executable, "-c", RACER, str(runs), "r", str(go)], stdout=subprocess.PIPE,
-                                   text=True) for _ in range(6)]
-        time.sleep(3.0)  # (all of them imported and polling)
+        end.unlink(missing_ok=True)
+        racers = [subprocess.Popen([sys.executable, "-c", RACER, str(runs), "r", str(go), str(end)],
+                                   stdout=subprocess.PIPE, text=True) for _ in range(6)]
+        assert [p.stdout.readline().strip() for p in racers] == ["ready"] * 6
         go.touch()
-        results = sorted(p.communicate(timeout=60)[0].strip() for p in racers)
+        results = sorted(p.stdout.readline().strip() for p in racers)
+        end.touch()
+        for p in racers:
+            p.wait(timeout=30)
         assert results == ["lost"] * 5 + ["won"], results
         claims.claim_path(runs, "r").unlink(missing_ok=True)  # (the winner ended without releasing)
+        assert not [f for f in runs.iterdir() if f.name != ".r.claim"]  # no lock or temp file left
+
+
+def test_a_takeover_lock_is_respected_while_its_process_lives_and_broken_after(tmp_path):
+    release = tmp_path / "release"
+    dead = hold(tmp_path, "r", release, "die")  # a stale claim
+    release.touch()
+    dead.wait(timeout=30)
+    claim = claims.claim_path(tmp_path, "r")
+    lock = claim.with_name(claim.name + ".takeover")
+    release.unlink()
+    taker = hold(tmp_path, "other", release, "release")  # a live process, taking "r" over just now
+    lock.write_text(json.dumps({**json.loads(claim.read_text()), "pid": taker.pid, "token": "x",
+                                "start": json.loads(claims.claim_path(tmp_path, "other").read_text())["start"]}))
+    assert claims.take(tmp_path, "r") is None
+    assert claims.holder(tmp_path, "r") == f"pid {taker.pid} on {socket.gethostname()}"  # busy, not free
+    release.touch()
+    taker.wait(timeout=30)  # ended inside its takeover: its lock is broken, the claim taken
+    assert claims.holder(tmp_path, "r") is None
+    mine = claims.take(tmp_path, "r")
+    assert mine is not None and json.loads(claim.read_text())["pid"] == os.getpid() and not lock.exists()
+    mine.release()
 
 
 def test_a_claim_is_released_only_by_its_own_holder(tmp_path):
@@ -183,3 +216,33 @@ def test_a_claim_is_released_only_by_its_own_holder(tmp_path):
     path.write_text(json.dumps({**record, "token": "someone else's"}))  # taken over while we were stopped
     mine.release()
     assert path.is_file()  # not ours any more: left alone
+
+
+def test_overwrite_keeps_what_the_holder_made_and_retrains_what_it_did_not(tiny_zoo, tmp_path):
+    runs, log, release = tmp_path / "runs", tmp_path / "log.txt", tmp_path / "release"
+    first, second = names(tiny_zoo, runs, "1,2")
+    run_cli(*transfer(tiny_zoo, runs, "1,2"), check=True)
+    env = {**os.environ, "COLUMNS": "300", "PYTHONWARNINGS": "ignore"}
+    for holder_makes_it in (True, False):
+        before = {n: claims.fingerprint(runs / n) for n in (first, second)}
+        holder = hold(runs, first, release, "release")
+        proc = subprocess.Popen([sys.executable, "-m", "multipolar_cli", *transfer(tiny_zoo, runs, "1,2"),
+                                 "--overwrite"], env=env, stdout=subprocess.DEVNULL, stderr=log.open("w"))
+        wait_for(lambda: claims.fingerprint(runs / second) != before[second]
+                 and f"waiting {first}" in log.read_text(), proc=proc)
+        if holder_makes_it:  # the holder's fresh run lands: a new folder in its place
+            os.rename(runs / first, tmp_path / "old")
+            shutil.copytree(tmp_path / "old", runs / first)
+            shutil.rmtree(tmp_path / "old")
+        made = claims.fingerprint(runs / first)
+        release.touch()
+        holder.wait(timeout=30)
+        release.unlink()
+        assert proc.wait(timeout=120) == 0, log.read_text()
+        lines = outcome_lines(log.read_text())
+        if holder_makes_it:  # kept, not trained a second time
+            assert lines["done"] == [second] and lines["kept"] == [first], lines
+            assert claims.fingerprint(runs / first) == made
+        else:  # the holder stopped without it: overwritten here, as asked
+            assert lines["done"] == [second, first], lines
+            assert claims.fingerprint(runs / first) not in (made, before[first])

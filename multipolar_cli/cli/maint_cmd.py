@@ -25,17 +25,20 @@ def clean(
     """
     from multipolar_cli.errors import UserError
     from multipolar_cli.fileio import leftovers, remove, unjudged
+    from multipolar_cli.training import claims
 
     for f in folders:
         if not f.is_dir():
             raise UserError(f"{f} is not a folder")
     found = [p for f in folders for p in leftovers(f, failed_too=not keep_failed)]
-    for p in found:
+    stale = [p for f in folders for p in claims.stale(f)]  # claims on runs of processes that are gone
+    for p in found + stale:
         print(p)
     if dry_run:
-        err.print(f"would remove {len(found)} leftover(s)", highlight=False)
+        err.print(f"would remove {len(found) + len(stale)} leftover(s)", highlight=False)
         return
-    kept = remove(found)
+    kept = remove(found) + [p for p in stale if not claims.remove_stale(p) and p.exists()]
+    found += stale
     for p in kept:
         why = "" if os.access(p.parent, os.W_OK) else f" (no permission to change {p.parent})"
         err.print(f"could not remove {p}{why}", highlight=False)

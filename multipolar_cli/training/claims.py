@@ -11,6 +11,9 @@ or its holder gave up (failed, stopped, killed), and they take it.
 
 A claim is stale, and taken over, when its process has ended on this machine, or, for another host's
 claim (whose processes we cannot see), when it was not refreshed for `fileio.CLAIM_STALE_SECONDS`.
+Only a takeover, under the claim's `.takeover` lock, removes a claim (`remove_stale` for `clean`):
+a clean-up that judged a claim stale and removed it later could remove the claim a takeover made
+in between.
 """
 
 from __future__ import annotations
@@ -22,9 +25,11 @@ import tempfile
 import threading
 import time
 import uuid
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
+from multipolar_cli.errors import UserError
 from multipolar_cli.fileio import _umask, claim_holder, owner_record, small_json
 
 HEARTBEAT_SECONDS = 30.0
@@ -34,14 +39,24 @@ POLL_SECONDS = 1.0  # how often a waiting process looks at the claims it waits f
 
 
 class RunBusy(Exception):
-    """The run is being trained by another live process: try it again once that one has ended."""
+    """The run is being trained by another live process: try it again once that one has ended.
+    `seen`: its run folder then (`fingerprint`), so that `--overwrite` keeps what the holder makes."""
 
-    def __init__(self, name: str, holder: str):
-        super().__init__(name, holder)  # (args: so that it crosses a process pool's pickling intact)
-        self.name, self.holder = name, holder
+    def __init__(self, name: str, holder: str, seen: str = "none"):
+        super().__init__(name, holder, seen)  # (args: so that it crosses a process pool's pickling intact)
+        self.name, self.holder, self.seen = name, holder, seen
 
     def __str__(self) -> str:
         return f"{self.name} is being trained by {self.holder}"
+
+
+def fingerprint(run_dir: str | os.PathLike) -> str:
+    """Which complete run a folder holds now ("none": none): its status.json's inode and mtime."""
+    try:
+        st = (Path(run_dir) / "status.json").stat()
+    except OSError:
+        return "none"
+    return f"{st.st_ino}:{st.st_mtime_ns}"
 
 
 def claim_path(runs: str | os.PathLike, name: str) -> Path:
@@ -56,8 +71,36 @@ def describe(rec: dict | None) -> str:
 
 def holder(runs: str | os.PathLike, name: str) -> str | None:
     """Who trains run `name` now ("pid 123 on host"), or None when no live process does."""
-    rec = claim_holder(claim_path(runs, name))
+    path = claim_path(runs, name)
+    rec = claim_holder(path)
+    if rec is None:  # stale or none: but one process may be taking it over just now
+        rec = claim_holder(_lock_path(path), TAKEOVER_SECONDS)
     return None if rec is None else describe(rec)
+
+
+def stale(root: str | os.PathLike) -> list[Path]:
+    """The claims under `root` whose process is gone (`multipolar clean` lists them; `remove_stale`)."""
+    found = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        dirnames[:] = [d for d in dirnames if not d.startswith(".") and ".partial-" not in d]
+        for f in filenames:
+            p = Path(dirpath) / f
+            rec = small_json(p) if f.startswith(".") and f.endswith(".claim") else None
+            if isinstance(rec, dict) and {"token", "run"} <= rec.keys() and claim_holder(p) is None:
+                found.append(p)
+    return sorted(found)
+
+
+def remove_stale(path: Path) -> bool:
+    """Remove the claim file `path` if its process is gone, as a takeover would (under its lock)."""
+    try:
+        with _takeover(path, {**owner_record(), "token": uuid.uuid4().hex}) as locked:
+            if not locked or claim_holder(path) is not None:
+                return False
+            path.unlink(missing_ok=True)
+            return True
+    except OSError:  # (a folder we may not change: `clean` says so)
+        return False
 
 
 class Claim:
@@ -92,6 +135,14 @@ class Claim:
 
 def take(runs: str | os.PathLike, name: str) -> Claim | None:
     """Claim run `name` for this process; None if a live process holds it (or is taking it over)."""
+    try:
+        return _take(runs, name)
+    except PermissionError as e:
+        raise UserError(f"cannot claim run {name} in {runs} (the file that says which process trains it): "
+                        f"{e.strerror}") from None
+
+
+def _take(runs: str | os.PathLike, name: str) -> Claim | None:
     path = claim_path(runs, name)
     path.parent.mkdir(parents=True, exist_ok=True)
     token = uuid.uuid4().hex
@@ -100,25 +151,47 @@ def take(runs: str | os.PathLike, name: str) -> Claim | None:
         return Claim(path, token)
     if claim_holder(path) is not None:
         return None
-    # a stale claim: taken over by one process at a time, the one that creates the takeover lock (so no
-    # two of them remove each other's new claims); one left by a process killed inside this takes 10 s
-    lock = path.with_name(f"{path.name}.takeover")
-    if not _create(lock, record):
-        try:
-            if time.time() - lock.stat().st_mtime < TAKEOVER_SECONDS:
-                return None
-            lock.unlink()
-        except FileNotFoundError:
-            pass
-        if not _create(lock, record):
-            return None
-    try:
-        if claim_holder(path) is not None:  # (made by a process that came after the stale one's removal)
+    # a stale claim: taken over by one process at a time, the one holding the takeover lock (so no two
+    # of them remove each other's new claims)
+    with _takeover(path, record) as locked:
+        if not locked or claim_holder(path) is not None:  # (a claim made after the stale one's removal)
             return None
         path.unlink(missing_ok=True)
         return Claim(path, token) if _create(path, record) else None
+
+
+def _lock_path(path: Path) -> Path:
+    return path.with_name(f"{path.name}.takeover")
+
+
+@contextmanager
+def _takeover(path: Path, record: dict) -> Iterator[bool]:
+    """The takeover lock of claim `path` (True if this process got it), released on leaving. A lock
+    whose process is gone (killed inside a takeover; another host's after TAKEOVER_SECONDS) is broken
+    by moving it aside, and put back if what was moved is not the lock that was judged."""
+    lock = _lock_path(path)
+    got = _create(lock, record)
+    if not got:
+        judged = small_json(lock)
+        if claim_holder(lock, TAKEOVER_SECONDS) is None:
+            aside = lock.with_name(f"{lock.name}.{uuid.uuid4().hex[:8]}.broken")
+            try:
+                os.rename(lock, aside)
+            except FileNotFoundError:
+                pass
+            else:
+                if small_json(aside) != judged:  # a new lock, made after the judged one went: give it back
+                    try:
+                        os.link(aside, lock)
+                    except FileExistsError:
+                        pass
+                aside.unlink(missing_ok=True)
+            got = _create(lock, record)
+    try:
+        yield got
     finally:
-        lock.unlink(missing_ok=True)
+        if got and small_json(lock) == record:
+            lock.unlink(missing_ok=True)
 
 
 def _create(path: Path, record: dict) -> bool:
@@ -132,7 +205,8 @@ def _create(path: Path, record: dict) -> bool:
         try:
             os.link(tmp, path)
         except FileExistsError:
-            return False
+            # NFS: a link whose reply was lost is sent again and fails, though the first one made it
+            return os.stat(tmp).st_nlink == 2 and small_json(path) == record
         except OSError as e:
             if e.errno not in NO_HARD_LINKS:
                 raise

@@ -345,6 +345,9 @@ class TransferJob:
     # the sources themselves (MLP data), for a worker that cannot re-resolve the references (no
     # shared filesystem); None: resolved again from `source_records`, hashes checked
     payload: list | None = None
+    # with `overwrite`: the run folder (`claims.fingerprint`) when another process was training this run;
+    # a complete run other than that one is then its fresh result, kept (None: it was never so)
+    busy_seen: str | None = None
 
     @property
     def label(self) -> str:
@@ -466,7 +469,8 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
     # one process per run (another sweep into the same folder leaves it to us, `claims`)
     claim = claims.take(job.runs, job.name)
     if claim is None:
-        raise claims.RunBusy(job.name, claims.holder(job.runs, job.name) or "another process")
+        raise claims.RunBusy(job.name, claims.holder(job.runs, job.name) or "another process",
+                             claims.fingerprint(final_dir))
     with claim:
         kept = _kept(job, final_dir, report)  # finished by the holder we waited for
         if kept is not None:
@@ -491,11 +495,16 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
 
 
 def _kept(job: TransferJob, final_dir: Path, report: ProgressFn) -> dict[str, Any] | None:
-    done = completed_run(final_dir)
-    if done is None or job.overwrite:  # the name covers everything that determines the run
+    done = completed_run(final_dir)  # (the name covers everything that determines the run)
+    if done is None or (job.overwrite and not replaced_since(job.busy_seen, final_dir)):
         return None
     report(done.get("timesteps", 0), done.get("final_return"))
     return {"name": job.name, "path": str(final_dir), "final_return": done.get("final_return"), "skipped": True}
+
+
+def replaced_since(seen: str | None, final_dir: Path) -> bool:
+    """True if `final_dir` holds another run than it did when `seen` (`claims.fingerprint`) was taken."""
+    return seen is not None and claims.fingerprint(final_dir) != seen
 
 
 def partial_path(runs: Path, name: str) -> Path:

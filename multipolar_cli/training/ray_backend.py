@@ -244,7 +244,7 @@ def run_jobs(jobs: Sequence[Any], workers: int | None = None, threads: int = 1, 
     Ray instance started here gets workers x cpus_per_run CPUs (None: all of this machine's).
     cpus_per_run: CPUs Ray reserves per task (default: `threads`).
     """
-    from multipolar_cli.training.jobs import TransferJob, completed_run
+    from multipolar_cli.training.jobs import TransferJob, completed_run, replaced_since
 
     ray = import_ray()
     console = console or Console(stderr=True)
@@ -304,16 +304,24 @@ def run_jobs(jobs: Sequence[Any], workers: int | None = None, threads: int = 1, 
                 if workers is None and time.monotonic() - sized > 10.0:  # (nodes join and leave)
                     sized = time.monotonic()
                     at_once = max(1, int(ray.cluster_resources().get("CPU", 0) // cpus))
-                while queue and len(pending) < (workers or at_once):
+                while queue and len(pending) < min(workers or at_once, at_once):
                     i = queue.pop(0)
-                    done = None if jobs[i].overwrite else completed_run(Path(jobs[i].runs) / jobs[i].name)
-                    claim = None if done is not None else claims.take(jobs[i].runs, jobs[i].name)
+                    job, final = jobs[i], Path(jobs[i].runs) / jobs[i].name
+
+                    def finished() -> dict | None:  # (with --overwrite: only what a holder we waited for made)
+                        keep = not job.overwrite or replaced_since(job.busy_seen, final)
+                        return completed_run(final) if keep else None
+
+                    done = finished()
+                    claim = None if done is not None else claims.take(job.runs, job.name)
                     if done is None and claim is None:
                         waiting.append(i)
-                        view.waiting(i, claims.holder(jobs[i].runs, jobs[i].name) or "another process")
+                        if job.overwrite and job.busy_seen is None:
+                            job.busy_seen = claims.fingerprint(final)
+                        view.waiting(i, claims.holder(job.runs, job.name) or "another process")
                         continue
                     if claim is not None:
-                        done = None if jobs[i].overwrite else completed_run(Path(jobs[i].runs) / jobs[i].name)
+                        done = finished()
                     if done is not None:  # finished by the process we waited for
                         if claim is not None:
                             claim.release()

@@ -266,6 +266,7 @@ def _pool_round(ctx: Any, q: Any, threads: int, workers: int, jobs: Sequence[Any
     broke (a worker died), which leaves the outcomes of the runs it was doing or had not started None,
     the pids of the workers that died on their own (the pool then terminates the others: SIGTERM).
     `busy` is set to the runs another process was training (their outcomes stay None)."""
+    view.resume(sorted(busy))  # the last round's: tried again now
     busy.clear()
     pool = ProcessPoolExecutor(max_workers=min(workers, len(pending)), mp_context=ctx,
                                initializer=_worker_init, initargs=(q, threads, os.getpid()))
@@ -281,6 +282,7 @@ def _pool_round(ctx: Any, q: Any, threads: int, workers: int, jobs: Sequence[Any
                 continue
             except RunBusy as e:
                 busy.add(i)
+                _parked(jobs[i], e)
                 view.waiting(i, e.holder)
                 continue
             except Exception as e:  # noqa: BLE001 - (a stop of every run is raised: the others are stopped below)
@@ -298,6 +300,11 @@ def _pool_round(ctx: Any, q: Any, threads: int, workers: int, jobs: Sequence[Any
         return None
     procs = (getattr(pool, "_processes", None) or {}).items()  # (the pool keeps its dead workers here)
     return {pid for pid, p in procs if p.exitcode is not None and p.exitcode != -signal.SIGTERM}
+
+
+def _parked(job: Any, e: RunBusy) -> None:
+    if job.overwrite and job.busy_seen is None:  # (the first time: what the folder held before any holder)
+        job.busy_seen = e.seen
 
 
 def _remove_debris(jobs: Sequence[Any]) -> None:
@@ -336,6 +343,7 @@ def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: C
                         outcomes[i] = Outcome(job.label, True, execute(job, lambda s, r, i=i: update(i, s, r)))
                     except RunBusy as e:  # another process trains it: the others first, then wait for it
                         busy.append(i)
+                        _parked(job, e)
                         view.waiting(i, e.holder)
                         continue
                     except Exception as e:  # noqa: BLE001 - one failing run must not stop a sweep
@@ -378,7 +386,6 @@ def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: C
                         # only runs that other processes train are left: a new pool once one is free
                         wait_any((jobs[i].runs, jobs[i].name) for i in busy)
                         time.sleep(0.5)  # (the drain thread's last reports of the old pool: dropped)
-                        view.resume(sorted(busy))
                         continue
                     time.sleep(0.5)  # the drain thread's last reports of the dead pool (it polls every 0.2 s)
                     # the runs of the workers that died; else those that started in that pool; else the first
