@@ -191,7 +191,7 @@ def claim_holder(path: Path, stale_after: float = CLAIM_STALE_SECONDS) -> dict |
         raise
     rec = small_json(path)
     rec = rec if isinstance(rec, dict) else {}
-    if _here(rec):
+    if _here(rec) and rec.get("boot") == _boot_id():  # (a twin machine of the same hostname has another boot id)
         return None if record_gone(rec) else rec
     return rec if time.time() - mtime < stale_after else None
 
@@ -230,8 +230,6 @@ def leftovers(root: Path, failed_too: bool = True) -> list[Path]:
             p = Path(dirpath) / f
             if _TEMP_NAME.fullmatch(f) and _older_than(p, now, STALE_TMP_SECONDS):
                 found.append(p)
-            elif f.endswith(".claim.takeover") and _older_than(p, now, STALE_TMP_SECONDS):
-                found.append(p)
     return sorted(found)
 
 
@@ -247,7 +245,7 @@ def unjudged(root: Path) -> list[Path]:
             if d.startswith(".") or not _PARTIAL_NAME.search(d) or "partial-replaced-" in d or _status(p) == "failed":
                 continue
             owner = small_json(p / OWNER_FILE)
-            if not isinstance(owner, dict) or owner.get("host") != socket.gethostname():
+            if not isinstance(owner, dict) or not _here(owner):
                 found.append(p)
     return sorted(found)
 

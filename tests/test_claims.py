@@ -150,12 +150,17 @@ def test_claims_of_ended_processes_are_stale_and_cleaned_up(tiny_zoo, tmp_path):
                                 "run": "away"}))
     assert claims.holder(runs, "away") == "pid 1 on elsewhere.example"
     assert away not in claims.stale(runs)
+    # a twin machine of our hostname (a cloned VM, a container's fixed --hostname): its own boot id
+    twin = claims.claim_path(runs, "twin")
+    twin.write_text(json.dumps({**json.loads(claim.read_text()), "boot": "another boot", "run": "twin"}))
+    assert claims.holder(runs, "twin") is not None and twin not in claims.stale(runs)
     old = time.time() - CLAIM_STALE_SECONDS - 5
-    os.utime(away, (old, old))
-    assert claims.holder(runs, "away") is None and away in claims.stale(runs)
+    for f in (away, twin):
+        os.utime(f, (old, old))
+    assert claims.holder(runs, "away") is None and away in claims.stale(runs) and twin in claims.stale(runs)
     proc = run_cli("clean", str(runs))
     assert proc.returncode == 0, proc.stderr
-    assert not claim.exists() and not away.exists()
+    assert not claim.exists() and not away.exists() and not twin.exists()
     # and the run is free: the next command trains it
     proc = run_cli(*transfer(tiny_zoo, runs, "1"))
     assert proc.returncode == 0, proc.stderr
@@ -205,6 +210,16 @@ def test_a_takeover_lock_is_respected_while_its_process_lives_and_broken_after(t
     mine = claims.take(tmp_path, "r")
     assert mine is not None and json.loads(claim.read_text())["pid"] == os.getpid() and not lock.exists()
     mine.release()
+    # a live process's lock with no claim beside it (its takeover is over): the run is free
+    release.unlink()
+    taker = hold(tmp_path, "other2", release, "release")
+    lock.write_text(json.dumps({**json.loads(claims.claim_path(tmp_path, "other2").read_text()), "token": "y"}))
+    assert not claim.exists() and claims.holder(tmp_path, "r") is None
+    mine = claims.take(tmp_path, "r")
+    assert mine is not None
+    mine.release()
+    release.touch()
+    taker.wait(timeout=30)
 
 
 def test_a_claim_is_released_only_by_its_own_holder(tmp_path):

@@ -37,7 +37,7 @@ def clean(
     if dry_run:
         err.print(f"would remove {len(found) + len(stale)} leftover(s)", highlight=False)
         return
-    kept = remove(found) + [p for p in stale if not claims.remove_stale(p) and p.exists()]
+    kept = remove(found) + [p for p in stale if not claims.remove_stale(p)]
     found += stale
     for p in kept:
         why = "" if os.access(p.parent, os.W_OK) else f" (no permission to change {p.parent})"

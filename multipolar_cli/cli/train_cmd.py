@@ -224,7 +224,7 @@ def _clean_debris(runs: Path) -> None:
     from multipolar_cli.fileio import leftovers, remove
 
     debris = leftovers(runs, failed_too=False)
-    folders = sum(p.is_dir() for p in debris)  # (the rest: temp files, and claims, which go unsaid)
+    folders = sum(p.is_dir() for p in debris)  # (the rest, temp files of interrupted writes, go unsaid)
     if debris:
         remove(debris)
     if folders:

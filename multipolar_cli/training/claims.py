@@ -73,7 +73,7 @@ def holder(runs: str | os.PathLike, name: str) -> str | None:
     """Who trains run `name` now ("pid 123 on host"), or None when no live process does."""
     path = claim_path(runs, name)
     rec = claim_holder(path)
-    if rec is None:  # stale or none: but one process may be taking it over just now
+    if rec is None and path.exists():  # stale: but one process may be taking it over just now
         rec = claim_holder(_lock_path(path), TAKEOVER_SECONDS)
     return None if rec is None else describe(rec)
 
@@ -92,12 +92,13 @@ def stale(root: str | os.PathLike) -> list[Path]:
 
 
 def remove_stale(path: Path) -> bool:
-    """Remove the claim file `path` if its process is gone, as a takeover would (under its lock)."""
+    """Remove the claim file `path` if its process is gone, as a takeover would (under its lock); False
+    if it could not be removed (a folder we may not change).
+    True also when it is no longer there to remove: taken over, or being taken over, meanwhile."""
     try:
         with _takeover(path, {**owner_record(), "token": uuid.uuid4().hex}) as locked:
-            if not locked or claim_holder(path) is not None:
-                return False
-            path.unlink(missing_ok=True)
+            if locked and claim_holder(path) is None:
+                path.unlink(missing_ok=True)
             return True
     except OSError:  # (a folder we may not change: `clean` says so)
         return False
@@ -168,13 +169,15 @@ def _lock_path(path: Path) -> Path:
 def _takeover(path: Path, record: dict) -> Iterator[bool]:
     """The takeover lock of claim `path` (True if this process got it), released on leaving. A lock
     whose process is gone (killed inside a takeover; another host's after TAKEOVER_SECONDS) is broken
-    by moving it aside, and put back if what was moved is not the lock that was judged."""
+    by moving it aside, and put back if what was moved is not the lock that was judged. (POSIX has no
+    compare-and-delete: three processes at a dead lock within the same moments can still both get
+    it; the cost is a run trained twice, as before claims.)"""
     lock = _lock_path(path)
     got = _create(lock, record)
     if not got:
         judged = small_json(lock)
         if claim_holder(lock, TAKEOVER_SECONDS) is None:
-            aside = lock.with_name(f"{lock.name}.{uuid.uuid4().hex[:8]}.broken")
+            aside = lock.with_name(f"{lock.name}.{uuid.uuid4().hex[:8]}.tmp")  # (fileio's temp names: aged out)
             try:
                 os.rename(lock, aside)
             except FileNotFoundError:
@@ -222,10 +225,14 @@ def _create(path: Path, record: dict) -> bool:
 
 
 def wait_any(where: Iterable[tuple[str | os.PathLike, str]], poll: float = POLL_SECONDS) -> None:
-    """Return once any of the (runs, name) claims has no live holder (the run is complete, or free)."""
+    """Return once any of the (runs, name) claims has no live holder (the run is complete, or free), or
+    cannot be read: trying the run again then reports why, as that run's failure."""
     where = list(where)
-    while where and all(holder(runs, name) is not None for runs, name in where):
-        time.sleep(poll)
+    try:
+        while where and all(holder(runs, name) is not None for runs, name in where):
+            time.sleep(poll)
+    except OSError:
+        return
 
 
 class _Beater:

@@ -463,14 +463,14 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
     complete. A failed run leaves its partial folder, status "failed", for inspection
     (`multipolar clean` removes it)."""
     final_dir = Path(job.runs) / job.name
+    seen = claims.fingerprint(final_dir)  # (before the claim: a holder that lands its run after it is told)
     kept = _kept(job, final_dir, report)
     if kept is not None:
         return kept
     # one process per run (another sweep into the same folder leaves it to us, `claims`)
     claim = claims.take(job.runs, job.name)
     if claim is None:
-        raise claims.RunBusy(job.name, claims.holder(job.runs, job.name) or "another process",
-                             claims.fingerprint(final_dir))
+        raise claims.RunBusy(job.name, claims.holder(job.runs, job.name) or "another process", seen)
     with claim:
         kept = _kept(job, final_dir, report)  # finished by the holder we waited for
         if kept is not None:

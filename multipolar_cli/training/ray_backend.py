@@ -11,7 +11,7 @@ per job out, the same run folders. Nothing needs a shared filesystem:
   as bytes; the driver writes them into a `.partial-*` folder and renames it into place (`install_run`),
   so a run folder appears complete or not at all, and only on the driver's machine;
 - the driver claims a run while its task is in flight (`claims`), so two commands training into one runs
-  folder split its runs; it submits only as many tasks as the cluster can run at once;
+  folder split its runs; it submits only as many tasks as the cluster can run at once (or `-j`);
 - runs already complete are skipped, so a rerun resumes; a task whose worker dies is retried
   (`max_retries`, bounded), ordinary errors are not (they are deterministic): the run is reported
   failed with its reason, and the other runs go on.
@@ -225,6 +225,14 @@ def _install(job: Any, result: dict[str, Any]) -> Outcome:
                                      "final_return": result["status"]["final_return"], "skipped": kept})
 
 
+def _finished(job: Any, final: Path) -> dict | None:
+    """The complete run to keep in `final` (with --overwrite: only one a holder we waited for made)."""
+    from multipolar_cli.training.jobs import completed_run, replaced_since
+
+    keep = not job.overwrite or replaced_since(job.busy_seen, final)
+    return completed_run(final) if keep else None
+
+
 def _lost(ray: Any, e: Exception, retries: int) -> str:
     """Why a task gave no result: it raised outside the run (not retried), or its worker kept dying."""
     if isinstance(e, ray.exceptions.RayTaskError):
@@ -244,7 +252,7 @@ def run_jobs(jobs: Sequence[Any], workers: int | None = None, threads: int = 1, 
     Ray instance started here gets workers x cpus_per_run CPUs (None: all of this machine's).
     cpus_per_run: CPUs Ray reserves per task (default: `threads`).
     """
-    from multipolar_cli.training.jobs import TransferJob, completed_run, replaced_since
+    from multipolar_cli.training.jobs import TransferJob, completed_run
 
     ray = import_ray()
     console = console or Console(stderr=True)
@@ -301,27 +309,29 @@ def run_jobs(jobs: Sequence[Any], workers: int | None = None, threads: int = 1, 
                     queue += free
                     view.resume(free)
                     waiting = [i for i in waiting if i not in free]
-                if workers is None and time.monotonic() - sized > 10.0:  # (nodes join and leave)
+                if time.monotonic() - sized > 10.0:  # (nodes join and leave)
                     sized = time.monotonic()
                     at_once = max(1, int(ray.cluster_resources().get("CPU", 0) // cpus))
-                while queue and len(pending) < min(workers or at_once, at_once):
+                # -j N: N in flight, more than the cluster holds now if asked (what an autoscaler sees)
+                while queue and len(pending) < (workers or at_once):
                     i = queue.pop(0)
                     job, final = jobs[i], Path(jobs[i].runs) / jobs[i].name
-
-                    def finished() -> dict | None:  # (with --overwrite: only what a holder we waited for made)
-                        keep = not job.overwrite or replaced_since(job.busy_seen, final)
-                        return completed_run(final) if keep else None
-
-                    done = finished()
-                    claim = None if done is not None else claims.take(job.runs, job.name)
+                    seen = claims.fingerprint(final)
+                    done = _finished(job, final)
+                    try:
+                        claim = None if done is not None else claims.take(job.runs, job.name)
+                    except UserError as e:  # (this run's claim file: its failure alone, as on the local backend)
+                        outcomes[i] = Outcome(job.label, False, error=str(e))
+                        view.finished(i, outcomes[i])
+                        continue
                     if done is None and claim is None:
                         waiting.append(i)
                         if job.overwrite and job.busy_seen is None:
-                            job.busy_seen = claims.fingerprint(final)
+                            job.busy_seen = seen
                         view.waiting(i, claims.holder(job.runs, job.name) or "another process")
                         continue
                     if claim is not None:
-                        done = finished()
+                        done = _finished(job, final)
                     if done is not None:  # finished by the process we waited for
                         if claim is not None:
                             claim.release()
