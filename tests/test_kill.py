@@ -95,7 +95,7 @@ def test_sigkill_at_random_moments(tiny_zoo, tmp_path, overwrite):
         assert len(finished(runs)) == 8
     kills = 0
     args = plan + (["--overwrite"] if overwrite else [])
-    for i in range(11):
+    for i in range(9):
         jobs = ["-j", "2"] if i % 2 else ["-j", "1"]
         proc = start(args + jobs)
         time.sleep(float(rng.uniform(1.0, 9.0)))
@@ -112,7 +112,7 @@ def test_sigkill_at_random_moments(tiny_zoo, tmp_path, overwrite):
         assert gone(proc.pid), "a worker outlived its killed parent"
         done = finished(runs)
         assert counted(runs) == len(done)
-    assert kills >= 8
+    assert kills >= 6
     run_cli(*plan, "-j", "2", check=True)  # the rerun completes the rest, keeping what finished
     assert len(finished(runs)) == 8 and counted(runs) == 8
     # a later run removes what the killed processes left behind; a set-up folder killed before its

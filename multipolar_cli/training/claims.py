@@ -92,9 +92,9 @@ def stale(root: str | os.PathLike) -> list[Path]:
 
 
 def remove_stale(path: Path) -> bool:
-    """Remove the claim file `path` if its process is gone, as a takeover would (under its lock); False
-    if it could not be removed (a folder we may not change).
-    True also when it is no longer there to remove: taken over, or being taken over, meanwhile."""
+    """Remove the claim file `path` if its process is gone, as a takeover would (under its lock). True
+    once it is gone: removed here, or taken over (or being taken over) by another process meanwhile;
+    False if it could not be removed (a folder we may not change)."""
     try:
         with _takeover(path, {**owner_record(), "token": uuid.uuid4().hex}) as locked:
             if locked and claim_holder(path) is None:
