@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import errno
+import functools
 import json
 import os
 import re
@@ -95,6 +96,7 @@ def owner_record() -> dict[str, Any]:
             "pidns": _pid_namespace()}
 
 
+@functools.cache  # (a process stays in its pid namespace)
 def _pid_namespace() -> str | None:
     """This process's pid namespace: containers on one machine may share its hostname and boot id, and
     not see each other's pids."""

@@ -5,9 +5,9 @@ sweep resumed while the first one still runs) split the runs between them instea
 one twice. Before a run starts, its process creates `<runs>/.<name>.claim` holding its owner record,
 as a hard link to a temp file written first: creating a name that exists fails, so of several
 processes exactly one succeeds. It refreshes the file's mtime every HEARTBEAT_SECONDS while it holds
-it. The others leave that run for later and train the next one; when
-nothing else is left they wait until the holder ends (`wait_any`): the run is then complete (kept),
-or its holder gave up (failed, stopped, killed), and they take it.
+it. The others leave that run for later and train the next one; when nothing else is left they wait
+until the holder ends (`wait_any`): the run is then complete (kept), or its holder gave up (failed,
+stopped, killed), and they take it.
 
 A claim is stale, and taken over, when its process has ended on this machine, or, for another host's
 claim (whose processes we cannot see), when it was not refreshed for `fileio.CLAIM_STALE_SECONDS`.

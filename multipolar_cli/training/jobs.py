@@ -495,16 +495,26 @@ def run_transfer(job: TransferJob, report: ProgressFn) -> dict[str, Any]:
 
 
 def _kept(job: TransferJob, final_dir: Path, report: ProgressFn) -> dict[str, Any] | None:
-    done = completed_run(final_dir)  # (the name covers everything that determines the run)
-    if done is None or (job.overwrite and not replaced_since(job.busy_seen, final_dir)):
+    done = run_to_keep(job)
+    if done is None:
         return None
     report(done.get("timesteps", 0), done.get("final_return"))
-    return {"name": job.name, "path": str(final_dir), "final_return": done.get("final_return"), "skipped": True}
+    return kept_result(job, done)
 
 
-def replaced_since(seen: str | None, final_dir: Path) -> bool:
-    """True if `final_dir` holds another run than it did when `seen` (`claims.fingerprint`) was taken."""
-    return seen is not None and claims.fingerprint(final_dir) != seen
+def run_to_keep(job: TransferJob) -> dict | None:
+    """The status of the complete run in the job's folder that stands for it (the name covers everything
+    that determines the run), or None: train it. With `overwrite`, only a run another process made
+    while this one waited for it (`busy_seen`) stands."""
+    final_dir = Path(job.runs) / job.name
+    if job.overwrite and (job.busy_seen is None or claims.fingerprint(final_dir) == job.busy_seen):
+        return None
+    return completed_run(final_dir)
+
+
+def kept_result(job: TransferJob, done: dict) -> dict[str, Any]:
+    return {"name": job.name, "path": str(Path(job.runs) / job.name), "final_return": done.get("final_return"),
+            "skipped": True}
 
 
 def partial_path(runs: Path, name: str) -> Path:

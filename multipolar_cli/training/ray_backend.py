@@ -37,7 +37,7 @@ from rich.console import Console
 from multipolar_cli import __version__
 from multipolar_cli.errors import UserError
 from multipolar_cli.training import claims
-from multipolar_cli.training.runner import Outcome, RunsView, _announce
+from multipolar_cli.training.runner import Outcome, RunsView, _announce, _parked
 
 MAX_RETRIES = 2  # re-runs of a task whose worker process died (a crash is not retried forever)
 INSTALL_HINT = 'pip install "multipolar[ray]"'
@@ -225,14 +225,6 @@ def _install(job: Any, result: dict[str, Any]) -> Outcome:
                                      "final_return": result["status"]["final_return"], "skipped": kept})
 
 
-def _finished(job: Any, final: Path) -> dict | None:
-    """The complete run to keep in `final` (with --overwrite: only one a holder we waited for made)."""
-    from multipolar_cli.training.jobs import completed_run, replaced_since
-
-    keep = not job.overwrite or replaced_since(job.busy_seen, final)
-    return completed_run(final) if keep else None
-
-
 def _lost(ray: Any, e: Exception, retries: int) -> str:
     """Why a task gave no result: it raised outside the run (not retried), or its worker kept dying."""
     if isinstance(e, ray.exceptions.RayTaskError):
@@ -252,7 +244,7 @@ def run_jobs(jobs: Sequence[Any], workers: int | None = None, threads: int = 1, 
     Ray instance started here gets workers x cpus_per_run CPUs (None: all of this machine's).
     cpus_per_run: CPUs Ray reserves per task (default: `threads`).
     """
-    from multipolar_cli.training.jobs import TransferJob, completed_run
+    from multipolar_cli.training.jobs import TransferJob, kept_result, run_to_keep
 
     ray = import_ray()
     console = console or Console(stderr=True)
@@ -268,10 +260,9 @@ def run_jobs(jobs: Sequence[Any], workers: int | None = None, threads: int = 1, 
     outcomes: list[Outcome | None] = [None] * len(jobs)
     todo = []
     for i, job in enumerate(jobs):  # complete runs are kept: a rerun resumes where the last one stopped
-        done = None if job.overwrite else completed_run(Path(job.runs) / job.name)
+        done = run_to_keep(job)
         if done is not None:
-            outcomes[i] = Outcome(job.label, True, {"name": job.name, "path": str(Path(job.runs) / job.name),
-                                                    "final_return": done.get("final_return"), "skipped": True})
+            outcomes[i] = Outcome(job.label, True, kept_result(job, done))
             _announce(console, outcomes[i])
         else:
             todo.append(i)
@@ -315,9 +306,9 @@ def run_jobs(jobs: Sequence[Any], workers: int | None = None, threads: int = 1, 
                 # -j N: N in flight, more than the cluster holds now if asked (what an autoscaler sees)
                 while queue and len(pending) < (workers or at_once):
                     i = queue.pop(0)
-                    job, final = jobs[i], Path(jobs[i].runs) / jobs[i].name
-                    seen = claims.fingerprint(final)
-                    done = _finished(job, final)
+                    job = jobs[i]
+                    seen = claims.fingerprint(Path(job.runs) / job.name)
+                    done = run_to_keep(job)
                     try:
                         claim = None if done is not None else claims.take(job.runs, job.name)
                     except UserError as e:  # (this run's claim file: its failure alone, as on the local backend)
@@ -326,18 +317,15 @@ def run_jobs(jobs: Sequence[Any], workers: int | None = None, threads: int = 1, 
                         continue
                     if done is None and claim is None:
                         waiting.append(i)
-                        if job.overwrite and job.busy_seen is None:
-                            job.busy_seen = seen
+                        _parked(job, seen)
                         view.waiting(i, claims.holder(job.runs, job.name) or "another process")
                         continue
                     if claim is not None:
-                        done = _finished(job, final)
+                        done = run_to_keep(job)
                     if done is not None:  # finished by the process we waited for
                         if claim is not None:
                             claim.release()
-                        outcomes[i] = Outcome(jobs[i].label, True, {
-                            "name": jobs[i].name, "path": str(Path(jobs[i].runs) / jobs[i].name),
-                            "final_return": done.get("final_return"), "skipped": True})
+                        outcomes[i] = Outcome(job.label, True, kept_result(job, done))
                         view.finished(i, outcomes[i])
                         continue
                     held[i] = claim

@@ -282,7 +282,7 @@ def _pool_round(ctx: Any, q: Any, threads: int, workers: int, jobs: Sequence[Any
                 continue
             except RunBusy as e:
                 busy.add(i)
-                _parked(jobs[i], e)
+                _parked(jobs[i], e.seen)
                 view.waiting(i, e.holder)
                 continue
             except Exception as e:  # noqa: BLE001 - (a stop of every run is raised: the others are stopped below)
@@ -302,9 +302,11 @@ def _pool_round(ctx: Any, q: Any, threads: int, workers: int, jobs: Sequence[Any
     return {pid for pid, p in procs if p.exitcode is not None and p.exitcode != -signal.SIGTERM}
 
 
-def _parked(job: Any, e: RunBusy) -> None:
+def _parked(job: Any, seen: str) -> None:
+    """Job `job` found its run busy, its folder then `seen` (`claims.fingerprint`): kept with --overwrite
+    if the holder replaces it (`jobs.run_to_keep`)."""
     if job.overwrite and job.busy_seen is None:  # (the first time: what the folder held before any holder)
-        job.busy_seen = e.seen
+        job.busy_seen = seen
 
 
 def _remove_debris(jobs: Sequence[Any]) -> None:
@@ -343,7 +345,7 @@ def run_jobs(jobs: Sequence[Any], workers: int = 1, threads: int = 1, console: C
                         outcomes[i] = Outcome(job.label, True, execute(job, lambda s, r, i=i: update(i, s, r)))
                     except RunBusy as e:  # another process trains it: the others first, then wait for it
                         busy.append(i)
-                        _parked(job, e)
+                        _parked(job, e.seen)
                         view.waiting(i, e.holder)
                         continue
                     except Exception as e:  # noqa: BLE001 - one failing run must not stop a sweep
